@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# The README's test command: set the machine up (scripts/setup.sh), then run the whole test suite.
+# Extra arguments go to pytest, e.g. `scripts/test.sh -m "not slow"` for the fast set.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+export MUJOCO_GL="${MUJOCO_GL:-osmesa}" PYOPENGL_PLATFORM="${PYOPENGL_PLATFORM:-osmesa}"
+set +e
+.venv/bin/python -m ruff check lerobot_tfd tests benchmarks
+lint=$?
+.venv/bin/python -m pytest "$@"
+rc=$?
+set -e
+if [ "$rc" -eq 5 ]; then
+    echo "[test] error: pytest collected no tests; that is a failure, not a pass" >&2
+    exit 1
+fi
+if [ "$lint" -ne 0 ]; then
+    echo "[test] error: ruff found problems (see above)" >&2
+    [ "$rc" -eq 0 ] && rc=1
+fi
+exit "$rc"
