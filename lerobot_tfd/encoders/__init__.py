@@ -3,6 +3,7 @@
 
 from lerobot_tfd.encoders.base import Backbone, ClipFeatures
 from lerobot_tfd.encoders.checkpoints import CheckpointError, ImportReport, load_original_checkpoint
+from lerobot_tfd.encoders.loading import encoder_directory, load_encoder
 from lerobot_tfd.encoders.registry import BACKBONES, BackboneSpec, available_backbones, get_backbone_spec
 from lerobot_tfd.encoders.resnet import R3MResNet
 from lerobot_tfd.encoders.tfd_encoder import TFDEncoder, build_backbone
@@ -22,6 +23,8 @@ __all__ = [
     "TFDEncoder",
     "available_backbones",
     "build_backbone",
+    "encoder_directory",
     "get_backbone_spec",
+    "load_encoder",
     "load_original_checkpoint",
 ]

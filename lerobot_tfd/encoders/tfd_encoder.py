@@ -185,14 +185,20 @@ class TFDEncoder(
         return self.backbone.forward_clip(x)
 
     # ---------------------------------------------------------------------------------------------- saving
-    def config_dict(self) -> dict[str, Any]:
-        """What `config.json` holds: the constructor arguments plus facts for people reading the file."""
+    def constructor_args(self) -> dict[str, Any]:
+        """The arguments that rebuild this encoder's architecture (and provenance) with `TFDEncoder(**args)`."""
         return {
             "backbone": self.backbone_name,
             "image_size": self.image_size,
             "num_frames": self.num_frames,
             "source_checkpoint": self.source_checkpoint,
             "fine_tuning": self.fine_tuning,
+        }
+
+    def config_dict(self) -> dict[str, Any]:
+        """What `config.json` holds: the constructor arguments plus facts for people reading the file."""
+        return {
+            **self.constructor_args(),
             "embed_dim": self.embed_dim,
             "family": self.spec.family,
             "preprocessing": {

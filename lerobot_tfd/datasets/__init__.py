@@ -1,0 +1,1 @@
+"""Demonstrations as LeRobotDatasets: the MetaWorld expert recorder (and, later, the Fanuc converter)."""

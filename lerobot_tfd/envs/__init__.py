@@ -1,0 +1,1 @@
+"""Simulators and LeRobot env plugins: the shared MetaWorld set-up and renderer (`metaworld_sim`)."""

@@ -1,0 +1,5 @@
+"""LeRobot policies of lerobot_tfd (importing this registers them with LeRobot)."""
+
+from lerobot_tfd.policies.tfd_bc import TFDBCConfig, TFDBCPolicy, make_tfd_bc_pre_post_processors
+
+__all__ = ["TFDBCConfig", "TFDBCPolicy", "make_tfd_bc_pre_post_processors"]

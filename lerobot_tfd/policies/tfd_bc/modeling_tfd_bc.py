@@ -1,0 +1,371 @@
+"""`tfd_bc`: behaviour cloning over a frozen visual encoder, R3M's downstream protocol, as a LeRobot policy.
+
+    image(s) --TFDEncoder--> (B, D) per camera --concat--> [e_1 .. e_K, proprio] --BatchNorm1d--> MLP --> actions
+
+After Nair et al. 2022 (R3M, `evaluation/r3meval/utils/fc_network.py`), which the TFD paper (Huo et al. 2023)
+follows downstream. Departures: actions are normalised (MEAN_STD) by LeRobot's processor, and a chunk of
+`chunk_size` actions may be predicted (1 by default, the protocol).
+
+Batch keys (after the preprocessor):
+    <camera key>        float (B, 3, H, W) in [0, 1]   -- not normalised: the encoder does that itself
+    observation.state   float (B, S)                    -- when proprioception is used
+    action              float (B, chunk, A)             -- training; `action_is_pad` (B, chunk) masks episode ends
+    index               int   (B,)                      -- training; keys the embedding cache
+"""
+
+from __future__ import annotations
+
+import contextvars
+import logging
+from collections import deque
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION, OBS_STATE
+from torch import Tensor, nn
+from torchvision.transforms import v2
+
+from lerobot_tfd.encoders import TFDEncoder, load_encoder
+from lerobot_tfd.policies.tfd_bc.configuration_tfd_bc import TFDBCConfig
+
+logger = logging.getLogger(__name__)
+
+# Set while `from_pretrained` builds the policy: the encoder is then built from `config.resolved_encoder`
+# with random weights that `model.safetensors` overwrites -- never from the network or the original file.
+_LOADING_SAVED_POLICY = contextvars.ContextVar("tfd_bc_loading_saved_policy", default=False)
+
+_ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "gelu": nn.GELU}
+
+
+class BCHead(nn.Module):
+    """R3M's FCNetwork: BatchNorm1d over the input, Linear -> act per hidden layer, then a small last layer."""
+
+    def __init__(
+        self,
+        in_dim: int,
+        out_dim: int,
+        hidden_dims: list[int],
+        activation: str = "tanh",
+        input_batchnorm: bool = True,
+        last_layer_scale: float = 0.01,
+    ) -> None:
+        super().__init__()
+        self.norm = nn.BatchNorm1d(in_dim) if input_batchnorm else nn.Identity()
+        layers: list[nn.Module] = []
+        width = in_dim
+        for hidden in hidden_dims:
+            layers += [nn.Linear(width, int(hidden)), _ACTIVATIONS[activation]()]
+            width = int(hidden)
+        self.mlp = nn.Sequential(*layers)
+        self.out = nn.Linear(width, out_dim)
+        with torch.no_grad():  # R3M: `param.data = 1e-2 * param.data` for the last layer's weight and bias
+            self.out.weight.mul_(last_layer_scale)
+            self.out.bias.mul_(last_layer_scale)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.out(self.mlp(self.norm(x)))
+
+
+class EmbeddingCache:
+    """Outputs of a frozen encoder by (camera, dataset frame `index`), with a pixel fingerprint per entry.
+
+    With a frozen encoder and unchanged pixels an embedding never changes, so a training step on a cached
+    frame is an MLP step. Each entry keeps a fingerprint of the pixels it was computed from (a fixed random
+    projection of a strided sample of them); a revisit whose pixels differ -- image augmentation, or a
+    different dataset behind the same indices -- invalidates the cache and switches it off for good.
+    """
+
+    SAMPLES = 4096
+
+    def __init__(self) -> None:
+        self.enabled = True
+        self.hits = 0
+        self.misses = 0
+        self.invalidations = 0
+        self._emb: dict[str, Tensor] = {}
+        self._fp: dict[str, Tensor] = {}
+        self._valid: dict[str, Tensor] = {}
+        self._weights: dict[tuple[int, str], Tensor] = {}
+
+    def __len__(self) -> int:
+        return int(sum(v.sum() for v in self._valid.values()))
+
+    def clear(self) -> None:
+        self._emb.clear()
+        self._fp.clear()
+        self._valid.clear()
+
+    def fingerprint(self, images: Tensor) -> Tensor:
+        """(B, ...) pixels -> (B,) float64 fingerprint."""
+        flat = images.detach().flatten(1)
+        stride = max(1, flat.shape[1] // self.SAMPLES)
+        sample = flat[:, ::stride].double()
+        key = (sample.shape[1], str(sample.device))
+        if key not in self._weights:
+            gen = torch.Generator().manual_seed(sample.shape[1])
+            self._weights[key] = torch.rand(sample.shape[1], generator=gen, dtype=torch.float64).to(
+                sample.device
+            )
+        return sample @ self._weights[key]
+
+    def lookup(self, camera: str, index: Tensor, fp: Tensor) -> tuple[Tensor, Tensor | None]:
+        """(hit mask (B,), embeddings of the hits (n_hits, D) or None). A changed fingerprint invalidates."""
+        valid = self._valid.get(camera)
+        if valid is None:
+            self.misses += index.numel()
+            return torch.zeros_like(index, dtype=torch.bool), None
+        inside = index < valid.shape[0]
+        safe = torch.where(inside, index, torch.zeros_like(index))
+        known = inside & valid[safe]
+        if known.any():
+            stale = known & ~torch.isclose(self._fp[camera][safe], fp, rtol=1e-6, atol=1e-6)
+            if stale.any():
+                self.invalidations += int(stale.sum())
+                self.enabled = False
+                self.clear()
+                logger.warning(
+                    "tfd_bc embedding cache: the pixels of frame index %d (camera %s) changed since it was cached "
+                    "(image augmentation?); the cache is cleared and switched off for this run",
+                    int(index[stale][0]),
+                    camera,
+                )
+                self.misses += index.numel()
+                return torch.zeros_like(index, dtype=torch.bool), None
+        self.hits += int(known.sum())
+        self.misses += int((~known).sum())
+        return known, self._emb[camera][safe[known]]
+
+    def store(self, camera: str, index: Tensor, fp: Tensor, emb: Tensor) -> None:
+        if not self.enabled or index.numel() == 0:
+            return
+        needed = int(index.max()) + 1
+        if camera not in self._valid:
+            self._emb[camera] = emb.new_zeros(0, emb.shape[1])
+            self._fp[camera] = fp.new_zeros(0)
+            self._valid[camera] = torch.zeros(0, dtype=torch.bool, device=emb.device)
+        if needed > self._valid[camera].shape[0]:
+            size = max(needed, 2 * self._valid[camera].shape[0], 1024)
+            grow = size - self._valid[camera].shape[0]
+            self._emb[camera] = torch.cat([self._emb[camera], emb.new_zeros(grow, emb.shape[1])])
+            self._fp[camera] = torch.cat([self._fp[camera], fp.new_zeros(grow)])
+            self._valid[camera] = torch.cat([self._valid[camera], self._valid[camera].new_zeros(grow)])
+        self._emb[camera][index] = emb.detach()
+        self._fp[camera][index] = fp
+        self._valid[camera][index] = True
+
+
+class TFDBCPolicy(PreTrainedPolicy):
+    """Behaviour cloning over a TFDEncoder (see the module docstring)."""
+
+    config_class = TFDBCConfig
+    name = "tfd_bc"
+
+    def __init__(self, config: TFDBCConfig, **kwargs: Any) -> None:
+        """`kwargs` (`dataset_stats`, `dataset_meta` from LeRobot's factory) are accepted and not needed."""
+        super().__init__(config)
+        config.validate_features()
+        self.config = config
+        self.encoder = self._build_encoder(config)
+        if config.freeze_encoder:
+            self.encoder.requires_grad_(False)
+            self.encoder.eval()
+        action_dim = config.action_feature.shape[0]
+        proprio_dim = config.input_features[OBS_STATE].shape[0] if config.proprio_enabled else 0
+        in_dim = len(config.camera_keys) * self.encoder.embed_dim + proprio_dim
+        self.head = BCHead(
+            in_dim,
+            config.chunk_size * action_dim,
+            list(config.hidden_dims),
+            activation=config.activation,
+            input_batchnorm=config.input_batchnorm,
+            last_layer_scale=config.last_layer_scale,
+        )
+        self.action_dim = action_dim
+        self.cache = EmbeddingCache()
+        self._warned_sizes: set[str] = set()
+        self.reset()
+
+    # ------------------------------------------------------------------------------------------ building
+    @staticmethod
+    def _build_encoder(config: TFDBCConfig) -> TFDEncoder:
+        if _LOADING_SAVED_POLICY.get() and config.resolved_encoder:
+            return TFDEncoder(**config.resolved_encoder)
+        if _LOADING_SAVED_POLICY.get():
+            logger.warning(
+                "config.json of this tfd_bc policy has no `resolved_encoder`; resolving %r", config.encoder
+            )
+        encoder = load_encoder(
+            config.encoder, weights=config.encoder_weights, image_size=config.encoder_image_size
+        )
+        config.resolved_encoder = encoder.constructor_args()
+        config.encoder_image_size = encoder.image_size
+        return encoder
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path: Any, **kwargs: Any) -> TFDBCPolicy:
+        """LeRobot's loading; the encoder comes from `model.safetensors` with everything else."""
+        token = _LOADING_SAVED_POLICY.set(True)
+        try:
+            return super().from_pretrained(pretrained_name_or_path, **kwargs)
+        finally:
+            _LOADING_SAVED_POLICY.reset(token)
+
+    def train(self, mode: bool = True) -> TFDBCPolicy:
+        """As nn.Module.train, but a frozen encoder stays in eval mode (its BatchNorm statistics are fixed)."""
+        super().train(mode)
+        if self.config.freeze_encoder:
+            self.encoder.eval()
+        return self
+
+    def get_optim_params(self) -> list:
+        head = [p for p in self.head.parameters() if p.requires_grad]
+        if self.config.freeze_encoder:
+            return head
+        lr = self.config.encoder_lr if self.config.encoder_lr is not None else self.config.optimizer_lr
+        return [
+            {"params": head},
+            {"params": [p for p in self.encoder.parameters() if p.requires_grad], "lr": lr},
+        ]
+
+    def reset(self) -> None:
+        self._action_queue: deque[Tensor] = deque([], maxlen=self.config.n_action_steps)
+
+    # ------------------------------------------------------------------------------------------ features
+    @property
+    def cache_active(self) -> bool:
+        return self.config.embedding_cache and self.config.freeze_encoder and self.cache.enabled
+
+    def _fit_image(self, key: str, images: Tensor) -> Tensor:
+        """Images of another size than the training data's are resized (and centre-cropped to the training
+        aspect ratio) to the training size, so the encoder sees them as it saw the training frames."""
+        _, height, width = self.config.input_features[key].shape
+        if tuple(images.shape[-2:]) == (height, width):
+            return images
+        h_in, w_in = images.shape[-2:]
+        if key not in self._warned_sizes:
+            self._warned_sizes.add(key)
+            aspect = " and aspect ratio" if h_in * width != w_in * height else ""
+            logger.warning(
+                "tfd_bc: camera `%s` gives %dx%d images but the policy was trained on %dx%d ones; they are resized "
+                "(size%s differ) -- expect a drop if the views differ",
+                key,
+                h_in,
+                w_in,
+                height,
+                width,
+                aspect,
+            )
+        scale = max(height / h_in, width / w_in)
+        resized = v2.functional.resize(
+            images, [max(height, round(h_in * scale)), max(width, round(w_in * scale))], antialias=True
+        )
+        return v2.functional.center_crop(resized, [height, width])
+
+    def _encode(self, images: Tensor) -> Tensor:
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.config.freeze_encoder):
+            return self.encoder(images)
+
+    def _embed_camera(self, key: str, images: Tensor, index: Tensor | None) -> Tensor:
+        if index is None or not self.cache_active:
+            return self._encode(images)
+        index = index.reshape(-1).long()
+        fp = self.cache.fingerprint(images)
+        hit, cached = self.cache.lookup(key, index, fp)
+        if cached is not None and bool(hit.all()):
+            return cached
+        miss = ~hit
+        fresh = self._encode(images[miss])  # (n_miss, D)
+        self.cache.store(key, index[miss], fp[miss], fresh)
+        out = fresh.new_empty(images.shape[0], fresh.shape[1])
+        out[miss] = fresh
+        if cached is not None:
+            out[hit] = cached
+        return out
+
+    def features(self, batch: dict[str, Tensor]) -> Tensor:
+        """[embedding of each camera, proprio] -> (B, K*D [+ S])."""
+        index = batch.get("index")  # dataset batches only: keys the embedding cache
+        parts = []
+        for key in self.config.camera_keys:
+            if key not in batch:
+                raise KeyError(
+                    f"tfd_bc expects camera `{key}` in the batch; it has {sorted(k for k in batch if k.startswith('observation'))}"
+                    " (rename cameras with --rename_map)"
+                )
+            parts.append(self._embed_camera(key, self._fit_image(key, batch[key]), index))
+        if self.config.proprio_enabled:
+            if OBS_STATE not in batch:
+                raise KeyError(f"tfd_bc was trained with proprioception but the batch has no `{OBS_STATE}`")
+            parts.append(batch[OBS_STATE].to(parts[0].dtype))
+        return torch.cat(parts, dim=-1)
+
+    # ------------------------------------------------------------------------------------------ policy API
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
+        """(B, chunk_size, action_dim) normalised actions."""
+        out = self.head(self.features(batch))  # (B, chunk * A)
+        return out.unflatten(-1, (self.config.chunk_size, self.action_dim))
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
+        """(B, action_dim): the next action, from a queue refilled with `n_action_steps` of a predicted chunk."""
+        self.eval()
+        if not self._action_queue:
+            chunk = self.predict_action_chunk(batch)[:, : self.config.n_action_steps]  # (B, n, A)
+            self._action_queue.extend(chunk.transpose(0, 1))
+        return self._action_queue.popleft()
+
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
+        """MSE to the demonstrated actions, masked by `action_is_pad`; `reduction="none"` gives (B,) losses."""
+        if reduction not in ("mean", "none"):
+            raise ValueError(f"`reduction` must be 'mean' or 'none', got {reduction!r}")
+        pred = self.predict_action_chunk(batch)  # (B, chunk, A)
+        target = batch[ACTION]
+        if target.ndim == 2:
+            target = target.unsqueeze(1)  # (B, 1, A)
+        if target.shape != pred.shape:
+            raise ValueError(
+                f"`action` has shape {tuple(target.shape)}, the policy predicts {tuple(pred.shape)}"
+            )
+        pad = batch.get(f"{ACTION}_is_pad")
+        valid = (
+            torch.ones(pred.shape[:2], device=pred.device) if pad is None else (~pad.bool()).to(pred.dtype)
+        )
+        sq = F.mse_loss(pred, target, reduction="none") * valid.unsqueeze(-1)  # (B, chunk, A)
+        counts = valid.sum(dim=1) * self.action_dim  # (B,)
+        per_sample = sq.sum(dim=(1, 2)) / counts.clamp_min(1)
+        loss = per_sample if reduction == "none" else sq.sum() / counts.sum().clamp_min(1)
+        info = {"mse": (sq.detach().sum() / counts.sum().clamp_min(1)).item()}
+        if self.cache_active:
+            info["cache_hit_rate"] = self.cache.hits / max(1, self.cache.hits + self.cache.misses)
+        return loss, info
+
+    # ------------------------------------------------------------------------------------------ Hub
+    def generate_model_card(self, *args: Any, **kwargs: Any) -> Any:
+        """LeRobot's card, with a section naming the visual encoder."""
+        card = super().generate_model_card(*args, **kwargs)
+        enc = self.config.resolved_encoder or {}
+        fine = enc.get("fine_tuning") or {}
+        lines = [
+            "",
+            "## Visual encoder",
+            "",
+            f"- encoder: `{self.config.encoder}` (backbone `{enc.get('backbone')}`, image size {enc.get('image_size')},"
+            f" embedding width {self.encoder.embed_dim} per camera)",
+            f"- source checkpoint: `{enc.get('source_checkpoint') or 'none'}`",
+            f"- fine-tuned with the Task Fusion Decoder: {'yes' if fine else 'no'}"
+            + (
+                f" ({', '.join(f'{k}: {v}' for k, v in fine.items() if not isinstance(v, dict))})"
+                if fine
+                else ""
+            ),
+            f"- frozen during behaviour cloning: {'yes' if self.config.freeze_encoder else 'no'}",
+            f"- cameras: {', '.join(f'`{k}`' for k in self.config.camera_keys)}; proprioception: "
+            f"{'yes' if self.config.proprio_enabled else 'no'}",
+            "",
+            "Trained with [lerobot_tfd](https://github.com/lerobot-tfd/lerobot_tfd) (`--policy.type=tfd_bc`); "
+            "install it (`pip install lerobot_policy_tfd`) to load this policy with `--policy.path`.",
+        ]
+        card.text = card.text.rstrip() + "\n" + "\n".join(lines) + "\n"
+        return card
