@@ -185,6 +185,7 @@ class TFDBCPolicy(PreTrainedPolicy):
         self.action_dim = action_dim
         self.cache = EmbeddingCache()
         self._warned_sizes: set[str] = set()
+        self._batch_hits = self._batch_lookups = 0
         self.reset()
 
     # ------------------------------------------------------------------------------------------ building
@@ -273,6 +274,8 @@ class TFDBCPolicy(PreTrainedPolicy):
         index = index.reshape(-1).long()
         fp = self.cache.fingerprint(images)
         hit, cached = self.cache.lookup(key, index, fp)
+        self._batch_hits += int(hit.sum())
+        self._batch_lookups += hit.numel()
         if cached is not None and bool(hit.all()):
             return cached
         miss = ~hit
@@ -287,6 +290,7 @@ class TFDBCPolicy(PreTrainedPolicy):
     def features(self, batch: dict[str, Tensor]) -> Tensor:
         """[embedding of each camera, proprio] -> (B, K*D [+ S])."""
         index = batch.get("index")  # dataset batches only: keys the embedding cache
+        self._batch_hits = self._batch_lookups = 0
         parts = []
         for key in self.config.camera_keys:
             if key not in batch:
@@ -337,8 +341,8 @@ class TFDBCPolicy(PreTrainedPolicy):
         per_sample = sq.sum(dim=(1, 2)) / counts.clamp_min(1)
         loss = per_sample if reduction == "none" else sq.sum() / counts.sum().clamp_min(1)
         info = {"mse": (sq.detach().sum() / counts.sum().clamp_min(1)).item()}
-        if self.cache_active:
-            info["cache_hit_rate"] = self.cache.hits / max(1, self.cache.hits + self.cache.misses)
+        if self.cache_active and self._batch_lookups:
+            info["cache_hit_rate"] = self._batch_hits / self._batch_lookups  # of this batch
         return loss, info
 
     # ------------------------------------------------------------------------------------------ Hub

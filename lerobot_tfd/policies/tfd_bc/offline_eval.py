@@ -1,0 +1,76 @@
+"""Offline check of a trained `tfd_bc` policy: action error on held-out demonstration frames.
+
+Loads the policy and its processors exactly as `lerobot-eval` does, runs it on the frames of the given
+episodes, and compares the unnormalised actions with the demonstrated ones. The baseline is the constant
+prediction of the mean action of the training episodes -- what a policy that learned nothing from its
+inputs would score.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+
+
+@dataclass
+class OfflineActionError:
+    policy_mse: float
+    mean_action_mse: float
+    frames: int
+    episodes: list[int]
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def load_policy_and_processors(path: str | Path, device: str = "cpu") -> tuple:
+    """(policy, preprocessor, postprocessor) of a saved `tfd_bc` checkpoint, as `lerobot-eval` builds them."""
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_tfd.policies.tfd_bc import TFDBCPolicy
+
+    cfg = PreTrainedConfig.from_pretrained(str(path))
+    cfg.device = device
+    cfg.pretrained_path = str(path)
+    policy = TFDBCPolicy.from_pretrained(str(path), config=cfg)
+    pre, post = make_pre_post_processors(
+        cfg, pretrained_path=str(path), preprocessor_overrides={"device_processor": {"device": device}}
+    )
+    return policy, pre, post
+
+
+@torch.no_grad()
+def offline_action_error(
+    policy_path: str | Path,
+    dataset_root: str | Path,
+    repo_id: str,
+    eval_episodes: list[int],
+    train_episodes: list[int],
+    batch_size: int = 64,
+) -> OfflineActionError:
+    """MSE of the policy's first predicted action vs. the demonstrations on `eval_episodes`, and of the
+    train-episode mean action on the same frames (both in the dataset's action units)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    policy, pre, post = load_policy_and_processors(policy_path)
+    policy.eval()
+    held_out = LeRobotDataset(repo_id, root=dataset_root, episodes=eval_episodes)
+    train = LeRobotDataset(repo_id, root=dataset_root, episodes=train_episodes)
+    train_actions = torch.as_tensor(
+        train.hf_dataset.select_columns(["action"]).with_format("numpy")[:]["action"]
+    )
+    mean_action = train_actions.float().mean(dim=0)
+    loader = torch.utils.data.DataLoader(held_out, batch_size=batch_size, shuffle=False, num_workers=0)
+    sq_policy = sq_mean = 0.0
+    count = 0
+    for batch in loader:
+        target = batch["action"].float()
+        obs = {k: v for k, v in batch.items() if k.startswith("observation.")}
+        pred = post(policy.predict_action_chunk(pre(obs))[:, 0])
+        sq_policy += float(((pred - target) ** 2).sum())
+        sq_mean += float(((mean_action - target) ** 2).sum())
+        count += target.numel()
+    return OfflineActionError(sq_policy / count, sq_mean / count, held_out.num_frames, list(eval_episodes))

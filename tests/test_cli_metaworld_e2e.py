@@ -1,0 +1,99 @@
+"""The CLI sequence users run, as real subprocesses: record demos, `lerobot-train --policy.type=tfd_bc`,
+reload the checkpoint, `lerobot-eval --env.type=metaworld` for one episode (LeRobot's MetaWorld env always
+runs 500 steps: about 2.5 minutes here, so this is the one full eval episode of the suite)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+BIN = Path(sys.executable).parent
+pytestmark = pytest.mark.slow
+
+
+def run(cmd: list[str], cwd: Path, timeout: int) -> subprocess.CompletedProcess:
+    env = dict(os.environ, MUJOCO_GL="osmesa", PYOPENGL_PLATFORM="osmesa", HF_HUB_OFFLINE="1")
+    out = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, env=env, timeout=timeout)
+    assert out.returncode == 0, f"{' '.join(cmd)} failed:\n{out.stdout[-2000:]}\n{out.stderr[-4000:]}"
+    return out
+
+
+def test_record_train_reload_eval(tmp_path):
+    root = tmp_path / "demos"
+    run(
+        [
+            str(BIN / "lerobot-tfd-record"),
+            "--task=drawer-open-v3",
+            "--n_episodes=2",
+            "--image_size=64",
+            "--render=fast",
+            f"--root={root}",
+            "--repo_id=local/drawer_e2e",
+        ],
+        tmp_path,
+        600,
+    )
+    assert (root / "meta" / "info.json").is_file()
+
+    out_dir = tmp_path / "train"
+    run(
+        [
+            str(BIN / "lerobot-train"),
+            "--policy.type=tfd_bc",
+            "--policy.device=cpu",
+            "--policy.push_to_hub=false",
+            "--policy.encoder=r3m-resnet18",
+            "--policy.encoder_image_size=64",
+            "--dataset.repo_id=local/drawer_e2e",
+            f"--dataset.root={root}",
+            "--steps=6",
+            "--batch_size=8",
+            "--num_workers=0",
+            "--save_freq=6",
+            f"--output_dir={out_dir}",
+        ],
+        tmp_path,
+        900,
+    )
+    ckpt = out_dir / "checkpoints" / "last" / "pretrained_model"
+    files = sorted(p.name for p in ckpt.iterdir())
+    assert {
+        "config.json",
+        "model.safetensors",
+        "policy_preprocessor.json",
+        "policy_postprocessor.json",
+        "train_config.json",
+    } <= set(files)
+
+    from lerobot_tfd.policies.tfd_bc.offline_eval import load_policy_and_processors
+
+    policy, pre, post = load_policy_and_processors(ckpt)
+    obs = {"observation.image": torch.rand(3, 64, 64), "observation.state": torch.zeros(4)}
+    action = post(policy.select_action(pre(obs)))
+    assert action.shape == (1, 4) and torch.isfinite(action).all()
+
+    eval_dir = tmp_path / "eval"
+    run(
+        [
+            str(BIN / "lerobot-eval"),
+            f"--policy.path={ckpt}",
+            "--policy.device=cpu",
+            "--env.type=metaworld",
+            "--env.task=drawer-open-v3",
+            "--eval.n_episodes=1",
+            "--eval.batch_size=1",
+            f"--output_dir={eval_dir}",
+        ],
+        tmp_path,
+        900,
+    )
+    info = json.loads((eval_dir / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 1
+    assert 0.0 <= info["overall"]["pc_success"] <= 100.0
+    assert info["per_task"][0]["task_group"] == "drawer-open-v3"
