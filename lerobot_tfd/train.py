@@ -546,6 +546,7 @@ def run(cfg: TrainConfig) -> Path:
                         "batch_in_epoch": batch_in_epoch,
                         "history": history,
                         "sigmas": unwrapped_criterion.weighting.sigmas(),
+                        "encoder_args": unwrapped.encoder.constructor_args(),
                     }
                     last_ckpt = save_checkpoint(
                         out, step, unwrapped, unwrapped_criterion, optimizer, scheduler, state, cfg

@@ -189,3 +189,19 @@ def test_two_cpu_processes_keep_identical_weights(fho_root, tmp_path):
     assert summary["processes"] == 2
     a, b = summary["rank_checksums"]
     assert a == b
+
+
+def test_eval_fho_reproduces_the_trainers_validation(fho_root, tmp_path):
+    from lerobot_tfd.eval_fho import EvalFHOConfig, evaluate, load_run
+
+    out = tmp_path / "run"
+    run(tiny_cfg(fho_root, out, steps=2, save_freq=2))
+    summary = json.loads((out / "train_summary.json").read_text())
+    result = evaluate(EvalFHOConfig(run=str(out), split="val", num_workers=0))
+    for key in ("oscc_accuracy", "pnr_error_official_s", "pnr_error_exact_s", "scod_ap50"):
+        assert result[key] == pytest.approx(summary["validation"][key], nan_ok=True), key
+    assert (out / "eval_val.json").is_file()
+    model, cfg, ckpt = load_run(out)
+    assert ckpt.name == "000002" and cfg.tasks == "all" and model.encoder.backbone_name == "r3m-resnet18"
+    with pytest.raises(FileNotFoundError, match="no TFD checkpoint"):
+        load_run(tmp_path)

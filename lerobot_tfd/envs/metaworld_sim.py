@@ -162,3 +162,116 @@ class CameraRenderer:
 
     def close(self) -> None:
         self._renderer.close()
+
+    def project(self, points: np.ndarray, camera: str | None = None) -> np.ndarray:
+        """World points (N, 3) -> pixel coordinates (N, 2) (x right, y down) in the images `render` returns
+        (flips included), and their depth in front of the camera (N,) as a third column."""
+        return project_points(
+            self.env.model, self.env.data, camera or next(iter(self._cams)), self.width, self.height, points
+        )
+
+    def box_of_bodies(
+        self, bodies: list[int], camera: str | None = None
+    ) -> tuple[float, float, float, float] | None:
+        """Pixel box (x, y, width, height) around the visible geoms of `bodies` in `camera`'s image, clipped to
+        the image; None when nothing of them is in view."""
+        corners = visible_geom_corners(self.env.model, self.env.data, bodies)
+        if corners.shape[0] == 0:
+            return None
+        uvz = self.project(corners, camera)
+        uvz = uvz[uvz[:, 2] > 1e-6]  # in front of the camera
+        if uvz.shape[0] == 0:
+            return None
+        x0, y0 = np.clip(uvz[:, :2].min(0), 0, [self.width, self.height])
+        x1, y1 = np.clip(uvz[:, :2].max(0), 0, [self.width, self.height])
+        if x1 - x0 < 1 or y1 - y0 < 1:
+            return None
+        return float(x0), float(y0), float(x1 - x0), float(y1 - y0)
+
+
+# ------------------------------------------------------------------------------------------------- geometry
+ROBOT_JOINT_PREFIXES = ("right_j", "r_close", "l_close")
+GRIPPER_BODY = "hand"
+VISIBLE_GROUPS = (0, 1, 2)  # MuJoCo's default visible geom groups (collision geoms sit in groups 3-5)
+
+
+def subtree(model: Any, root: int) -> list[int]:
+    """`root` and every body below it."""
+    out = [root]
+    for b in range(root + 1, model.nbody):
+        if model.body_parentid[b] in out:
+            out.append(b)
+    return out
+
+
+def gripper_bodies(model: Any) -> list[int]:
+    import mujoco
+
+    return subtree(model, mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, GRIPPER_BODY))
+
+
+def object_joints(model: Any) -> list[int]:
+    """Hinge and slide joints of the scene's object (every non-robot, non-free joint)."""
+    import mujoco
+
+    joints = []
+    for j in range(model.njnt):
+        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) or ""
+        if int(model.jnt_type[j]) in (
+            int(mujoco.mjtJoint.mjJNT_HINGE),
+            int(mujoco.mjtJoint.mjJNT_SLIDE),
+        ) and not name.startswith(ROBOT_JOINT_PREFIXES):
+            joints.append(j)
+    return joints
+
+
+def object_bodies(model: Any) -> list[int]:
+    """The bodies moved by the object's joints (the part whose state changes), with their subtrees."""
+    bodies: list[int] = []
+    for j in object_joints(model):
+        for b in subtree(model, int(model.jnt_bodyid[j])):
+            if b not in bodies:
+                bodies.append(b)
+    return bodies
+
+
+def object_state(model: Any, data: Any) -> np.ndarray:
+    """Positions of the object's joints (m or rad)."""
+    return np.array([data.qpos[model.jnt_qposadr[j]] for j in object_joints(model)], dtype=np.float64)
+
+
+def visible_geom_corners(model: Any, data: Any, bodies: list[int]) -> np.ndarray:
+    """World corners (8 per geom) of the bounding boxes of the visible geoms of `bodies`."""
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
+    out = []
+    body_set = set(bodies)
+    for g in range(model.ngeom):
+        if (
+            model.geom_bodyid[g] not in body_set
+            or model.geom_group[g] not in VISIBLE_GROUPS
+            or model.geom_rgba[g][3] == 0
+        ):
+            continue
+        center, half = model.geom_aabb[g][:3], model.geom_aabb[g][3:]
+        local = center + signs * half  # (8, 3) in the geom's frame
+        rot = data.geom_xmat[g].reshape(3, 3)
+        out.append(data.geom_xpos[g] + local @ rot.T)
+    return np.concatenate(out) if out else np.zeros((0, 3))
+
+
+def project_points(
+    model: Any, data: Any, camera: str, width: int, height: int, points: np.ndarray
+) -> np.ndarray:
+    """Pinhole projection through a MuJoCo camera (looks along its -z, y up; vertical field of view
+    `cam_fovy`), then the same flips `CameraRenderer.render` applies. Returns (N, 3): x, y pixels and depth."""
+    cam = camera_id(model, camera)
+    rot = data.cam_xmat[cam].reshape(3, 3)  # columns: camera axes in world coordinates
+    local = (np.asarray(points, dtype=np.float64) - data.cam_xpos[cam]) @ rot  # (N, 3) in the camera frame
+    depth = -local[:, 2]
+    focal = 0.5 * height / np.tan(np.deg2rad(model.cam_fovy[cam]) / 2)
+    safe = np.where(np.abs(depth) < 1e-9, 1e-9, depth)
+    x = width / 2 + focal * local[:, 0] / safe
+    y = height / 2 - focal * local[:, 1] / safe
+    if camera in FLIPPED_CAMERAS:
+        x, y = width - x, height - y
+    return np.stack([x, y, depth], axis=1)

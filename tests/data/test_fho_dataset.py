@@ -86,7 +86,7 @@ def _box_pixels(sample: dict) -> list[float]:
     key = sample["frames"][int(sample["keyframe"])].float().mean(0)  # (S, S)
     s = key.shape[-1]
     means = []
-    for (cx, cy, w, h) in sample["boxes"][sample["box_mask"]].tolist():
+    for cx, cy, w, h in sample["boxes"][sample["box_mask"]].tolist():
         x0, x1 = int(round((cx - w / 2) * s)) + 1, int(round((cx + w / 2) * s)) - 1
         y0, y1 = int(round((cy - h / 2) * s)) + 1, int(round((cy + h / 2) * s)) - 1
         if x1 > x0 and y1 > y0:
@@ -103,8 +103,11 @@ def test_boxes_survive_crop_and_flip(root, source):
         ds.set_epoch(epoch)
         for i in range(len(ds)):
             sample = ds[i]
-            assert sample["scod_mask"] and int(sample["meta"]["sampled_frames"][int(sample["keyframe"])]) == \
-                ds.items[i][1].frame_number  # the annotated frame is the keyframe, exactly
+            assert (
+                sample["scod_mask"]
+                and int(sample["meta"]["sampled_frames"][int(sample["keyframe"])])
+                == ds.items[i][1].frame_number
+            )  # the annotated frame is the keyframe, exactly
             boxes = sample["boxes"][sample["box_mask"]]
             assert ((boxes >= 0) & (boxes <= 1)).all() and (boxes[:, 2:] > 0).all()
             for mean in _box_pixels(sample):
@@ -142,7 +145,9 @@ def test_bad_annotations_are_named(tmp_path):
     no_video = {k: v for k, v in good.items() if k != "video_uid"} | {"unique_id": "no-video"}
     outside = oscc_row("pnr-out", "v", 0, 99, FPS, 150)
     path = _write_rows(tmp_path, [good, no_video])
-    with pytest.raises(AnnotationError, match=r"fho_oscc-pnr_train.json: clip no-video: missing fields \['video_uid'\]"):
+    with pytest.raises(
+        AnnotationError, match=r"fho_oscc-pnr_train.json: clip no-video: missing fields \['video_uid'\]"
+    ):
         read_oscc_pnr(path)
     path = _write_rows(tmp_path, [good, outside])
     with pytest.raises(AnnotationError, match=r"clip pnr-out: PNR frame 150 lies outside its window 0..99"):
@@ -164,10 +169,15 @@ def test_bad_scod_boxes_are_named(tmp_path):
     data["clips"][0]["pnr_frame"]["bbox"][0]["bbox"]["width"] = 0
     data["clips"][1]["post_frame"]["bbox"][0]["bbox"]["x"] = 60.0  # 60 + 20 > 64 pixels
     path.write_text(json.dumps(data))
-    with pytest.raises(AnnotationError, match=r"clip scod_clip0_train: pnr_frame box right_hand has zero size"):
+    with pytest.raises(
+        AnnotationError, match=r"clip scod_clip0_train: pnr_frame box right_hand has zero size"
+    ):
         FHODataset(tmp_path, "train", num_frames=4, image_size=32, tasks=("scod",))
     # with skip_bad both clips are skipped and counted; an empty split is still an error, with the counts
-    with pytest.raises(ValueError, match=r"split 'train' is empty .*0 clips kept, skipped: 1 zero-size box, 1 box outside image"):
+    with pytest.raises(
+        ValueError,
+        match=r"split 'train' is empty .*0 clips kept, skipped: 1 zero-size box, 1 box outside image",
+    ):
         FHODataset(tmp_path, "train", num_frames=4, image_size=32, tasks=("scod",), skip_bad=True)
 
 
@@ -175,20 +185,26 @@ def test_missing_or_unreadable_frames_are_named(tmp_path):
     write_fixture(tmp_path, "train", fmt="video", n_pos=2, n_neg=0, with_scod=False, include_real_row=False)
     ds = FHODataset(tmp_path, "train", num_frames=4, image_size=32, source="video", tasks=("oscc",))
     (tmp_path / "full_scale" / "video_pos0_train.mp4").unlink()
-    with pytest.raises(FrameReadError, match=r"video video_pos0_train not found: looked for .*full_scale/video_pos0_train.mp4"):
+    with pytest.raises(
+        FrameReadError,
+        match=r"video video_pos0_train not found: looked for .*full_scale/video_pos0_train.mp4",
+    ):
         ds[0]
     (tmp_path / "full_scale" / "video_pos1_train.mp4").write_bytes(b"\x00" * 100)
     with pytest.raises(FrameReadError, match=r"video_pos1_train.mp4: cannot decode frames"):
         ds[1]
-    skipping = FHODataset(tmp_path, "train", num_frames=4, image_size=32, source="video", tasks=("oscc",),
-                          skip_bad=True)
+    skipping = FHODataset(
+        tmp_path, "train", num_frames=4, image_size=32, source="video", tasks=("oscc",), skip_bad=True
+    )
     with pytest.raises(FrameReadError, match="no clip of split 'train' could be read"):
         skipping[0]
     assert skipping.read_failures["unreadable frames"] == 2
 
 
 def test_empty_or_absent_splits(tmp_path):
-    with pytest.raises(FileNotFoundError, match=r"split 'val' has no fho_oscc-pnr_val.json and fho_scod_val.json"):
+    with pytest.raises(
+        FileNotFoundError, match=r"split 'val' has no fho_oscc-pnr_val.json and fho_scod_val.json"
+    ):
         FHODataset(tmp_path, "val")
     write_annotations(tmp_path, "oscc-pnr", "val", [])
     (tmp_path / "frames_jpeg").mkdir()

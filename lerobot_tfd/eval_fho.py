@@ -1,0 +1,127 @@
+"""`lerobot-tfd-eval-fho`: the perceptual metrics of a TFD fine-tuning run on an FHO split.
+
+    lerobot-tfd-eval-fho --run=outputs/tfd/<run> [--split=val] [--data_root=...]
+
+Reports OSCC accuracy, the PNR localisation error in seconds twice -- `pnr_error_official_s`, exactly as
+Ego4D's `keyframe_distance` computes it (predicted index k mapped to (end - start) / T * k, fps from the clip's
+own frames and seconds), comparable with published numbers, and `pnr_error_exact_s`, measured with the frames
+that were really sampled -- and SCOD COCO AP / AP50 / AP75 per class. Writes `<run>/eval_<split>.json`.
+"""
+
+# No `from __future__ import annotations`: LeRobot's `parser.wrap` reads the config class off the annotation.
+
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import draccus
+import torch
+from safetensors.torch import load_file
+from torch.utils.data import DataLoader
+
+from lerobot_tfd.data.fho_dataset import FHODataset, fho_collate
+from lerobot_tfd.data.metrics import FHOMetrics
+from lerobot_tfd.encoders import TFDEncoder
+from lerobot_tfd.fusion import TFDModel
+from lerobot_tfd.train import CHECKPOINTS, LAST, TrainConfig
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class EvalFHOConfig:
+    """Args:
+    run: a `lerobot-tfd-train` output directory (its last checkpoint is used) or a checkpoint directory.
+    split: annotation split to evaluate.
+    data_root: FHO root (default: the run's `data.root`).
+    source: frames from `video`, `jpeg` or `auto`.
+    batch_size, num_workers: DataLoader settings; max_batches: cap (default: the whole split).
+    output: where to write the metrics JSON (default `<run>/eval_<split>.json`).
+    """
+
+    run: str = "outputs/tfd"
+    split: str = "val"
+    data_root: str | None = None
+    source: str = "auto"
+    batch_size: int = 8
+    num_workers: int = 2
+    max_batches: int | None = None
+    output: str | None = None
+
+
+def load_run(run: str | Path) -> tuple[TFDModel, TrainConfig, Path]:
+    """(model with the checkpoint's weights, its training config, checkpoint path) -- built without touching the
+    original encoder checkpoint or the network."""
+    path = Path(run).expanduser()
+    ckpt = path / CHECKPOINTS / LAST if (path / CHECKPOINTS).is_dir() else path
+    if not (ckpt / "model.safetensors").is_file() or not (ckpt / "training_state.json").is_file():
+        raise FileNotFoundError(
+            f"{run}: no TFD checkpoint (expected {ckpt}/model.safetensors and training_state.json)"
+        )
+    ckpt = ckpt.resolve()
+    cfg = draccus.decode(TrainConfig, json.loads((ckpt / "train_config.json").read_text()))
+    state = json.loads((ckpt / "training_state.json").read_text())
+    encoder = TFDEncoder(**state["encoder_args"])
+    model = TFDModel(encoder, cfg.decoder)
+    weights = load_file(str(ckpt / "model.safetensors"))
+    model.load_state_dict({k[6:]: v for k, v in weights.items() if k.startswith("model.")}, strict=True)
+    return model.eval(), cfg, ckpt
+
+
+@torch.no_grad()
+def evaluate(cfg: EvalFHOConfig) -> dict:
+    model, train_cfg, ckpt = load_run(cfg.run)
+    dataset = FHODataset(
+        cfg.data_root or train_cfg.data.root,
+        cfg.split,
+        num_frames=train_cfg.decoder.num_frames,
+        image_size=model.encoder.image_size,
+        train=False,
+        tasks=train_cfg.decoder.active_tasks,
+        source=cfg.source,
+        classes=tuple(train_cfg.decoder.scod_classes),
+        max_boxes=train_cfg.decoder.num_scod_tokens,
+    )
+    loader = DataLoader(
+        dataset, batch_size=cfg.batch_size, num_workers=cfg.num_workers, collate_fn=fho_collate
+    )
+    metrics = FHOMetrics(train_cfg.decoder.scod_classes)
+    for i, batch in enumerate(loader):
+        if cfg.max_batches is not None and i >= cfg.max_batches:
+            break
+        metrics.update(model(batch["frames"], batch["keyframe"]), batch)
+    result = {
+        "checkpoint": str(ckpt),
+        "split": cfg.split,
+        "data_root": str(dataset.root),
+        **metrics.compute(),
+    }
+    out = Path(cfg.output) if cfg.output else Path(cfg.run) / f"eval_{cfg.split}.json"
+    out.write_text(json.dumps(result, indent=2))
+    return result
+
+
+def _run() -> None:
+    from lerobot.configs import parser
+
+    @parser.wrap()
+    def eval_fho(cfg: EvalFHOConfig) -> None:
+        result = evaluate(cfg)
+        for key, value in result.items():
+            note = {
+                "pnr_error_official_s": "  (Ego4D keyframe_distance mapping)",
+                "pnr_error_exact_s": "  (frames really sampled)",
+            }.get(key, "")
+            print(f"{key}: {value}{note}")
+
+    eval_fho()
+
+
+def main() -> None:
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    _run()
+
+
+if __name__ == "__main__":
+    main()
