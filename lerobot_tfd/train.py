@@ -316,6 +316,15 @@ def lr_lambda(cfg: TrainConfig) -> Callable[[int], float]:
     return factor
 
 
+def make_adamw(params: Any, lr: float, weight_decay: float) -> torch.optim.AdamW:
+    """AdamW with PyTorch's fused kernel where it exists (CPU and CUDA; ~3x faster steps on a CPU), else the
+    default implementation -- the same arithmetic either way."""
+    try:
+        return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, fused=True)
+    except (RuntimeError, TypeError):
+        return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
+
+
 def mixed_precision(setting: str) -> str:
     if setting != "auto":
         return setting
@@ -396,7 +405,7 @@ def run(cfg: TrainConfig) -> Path:
     ]
     if groups["encoder"]:
         param_groups.append({"params": groups["encoder"], "lr": cfg.encoder_lr or cfg.lr})
-    optimizer = torch.optim.AdamW(param_groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    optimizer = make_adamw(param_groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(cfg))
 
     # -- data
@@ -470,7 +479,7 @@ def run(cfg: TrainConfig) -> Path:
 
     bar = tqdm(total=cfg.steps, initial=step, desc="TFD fine-tuning", unit="step", disable=not main)
     running: dict[str, float] = defaultdict(float)
-    counted, t_last, clips_since = 0, time.perf_counter(), 0
+    counted, t_last, clips_since, skipped_unreadable = 0, time.perf_counter(), 0, 0
     last_ckpt = resume_from
     val_metrics: dict[str, float] = {}
     model.train()
@@ -499,6 +508,7 @@ def run(cfg: TrainConfig) -> Path:
                     )
                 optimizer.step()
                 optimizer.zero_grad(set_to_none=True)
+            skipped_unreadable += int(batch["meta"]["skipped_unreadable"].sum())
             for k, v in terms.items():
                 running[k] += float(v.detach())
             running["loss"] += float(loss.detach())
@@ -567,6 +577,14 @@ def run(cfg: TrainConfig) -> Path:
     # Every process must end with the same weights (DDP keeps them in step); record it.
     checksum = torch.stack([p.detach().double().sum() for p in unwrapped.parameters()]).sum().reshape(1)
     rank_checksums = accelerator.gather(checksum.to(accelerator.device)).cpu().tolist()
+    skipped_total = int(
+        accelerator.gather(torch.tensor([skipped_unreadable], device=accelerator.device)).sum()
+    )
+    if skipped_total and main:
+        logger.warning(
+            "%d training clips had unreadable frames and were replaced by the next readable one",
+            skipped_total,
+        )
     encoder_dir = out / "encoder"
     if main:
         if len(set(rank_checksums)) > 1:
@@ -586,6 +604,7 @@ def run(cfg: TrainConfig) -> Path:
             "rank_checksums": rank_checksums,
             "train_counts": train_set.counts(),
             "skipped": {r.file: dict(r.skipped) for r in train_set.reports},
+            "skipped_unreadable_clips": skipped_total,
         }
         (out / "train_summary.json").write_text(json.dumps(summary, indent=2))
         logger.info("fine-tuned encoder saved to %s", encoder_dir)

@@ -205,3 +205,52 @@ def test_eval_fho_reproduces_the_trainers_validation(fho_root, tmp_path):
     assert ckpt.name == "000002" and cfg.tasks == "all" and model.encoder.backbone_name == "r3m-resnet18"
     with pytest.raises(FileNotFoundError, match="no TFD checkpoint"):
         load_run(tmp_path)
+
+
+def test_unreadable_clips_are_skipped_counted_and_reported(tmp_path):
+    root = tmp_path / "fho"
+    write_fixture(root, "train", fmt="video", n_pos=3, n_neg=2, with_scod=False, include_real_row=False)
+    (root / "full_scale" / "video_pos1_train.mp4").write_bytes(b"not a video")
+    data = DataConfig(root=str(root), image_size=32, num_workers=0, val_split=None, skip_bad=True)
+    out = tmp_path / "run"
+    run(tiny_cfg(root, out, tasks="time", steps=4, save_freq=4, data=data))
+    summary = json.loads((out / "train_summary.json").read_text())
+    assert summary["skipped_unreadable_clips"] >= 1
+    with pytest.raises(Exception, match=r"video_pos1_train.mp4: cannot decode frames"):
+        run(
+            tiny_cfg(
+                root,
+                tmp_path / "strict",
+                tasks="time",
+                steps=4,
+                data=DataConfig(root=str(root), image_size=32, num_workers=0, val_split=None),
+            )
+        )
+
+
+def test_push_to_hub_uploads_the_encoder(fho_root, tmp_path, monkeypatch):
+    from huggingface_hub import CommitInfo, HfApi
+
+    uploads = []
+
+    class _Repo:
+        repo_id = "tfd-test/encoder"
+
+    monkeypatch.setattr(HfApi, "create_repo", lambda self, repo_id, **kw: _Repo())
+
+    def upload_folder(self, *, repo_id, folder_path, **kwargs):
+        uploads.append((repo_id, sorted(p.name for p in Path(folder_path).iterdir())))
+        return CommitInfo(
+            commit_url=f"https://huggingface.co/{repo_id}/commit/{'0' * 40}",
+            commit_message="",
+            commit_description="",
+            oid="0" * 40,
+        )
+
+    monkeypatch.setattr(HfApi, "upload_folder", upload_folder)
+    run(
+        tiny_cfg(
+            fho_root, tmp_path / "run", steps=1, save_freq=1, push_to_hub=True, repo_id="tfd-test/encoder"
+        )
+    )
+    assert uploads == [("tfd-test/encoder", ["README.md", "config.json", "model.safetensors"])]

@@ -214,7 +214,11 @@ class FHODataset(Dataset):
         tried = 0
         while True:
             try:
-                return self._load(index)
+                sample = self._load(index)
+                # With skip_bad, the clips passed over before this one (unreadable frames) travel with the sample,
+                # so a training run can count them across DataLoader workers and report them at the end.
+                sample["meta"]["skipped_unreadable"] = torch.tensor(tried)
+                return sample
             except FrameReadError as e:
                 if not self.skip_bad:
                     raise

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import os
 from pathlib import Path
 from typing import Any
 
@@ -41,11 +42,20 @@ def video_backend() -> str:
     return get_safe_default_video_backend()
 
 
-@functools.lru_cache(maxsize=8)
+_DECODERS: dict[tuple[int, str], Any] = {}
+
+
 def _torchcodec_decoder(path: str) -> Any:
+    """An open torchcodec decoder for `path`, cached per process: a decoder inherited through fork (DataLoader
+    workers) shares its parent's demuxer state and must not be reused."""
     from torchcodec.decoders import VideoDecoder
 
-    return VideoDecoder(path, dimension_order="NHWC", seek_mode="approximate")
+    key = (os.getpid(), path)
+    if key not in _DECODERS:
+        if len(_DECODERS) >= 8:
+            _DECODERS.pop(next(iter(_DECODERS)))
+        _DECODERS[key] = VideoDecoder(path, dimension_order="NHWC", seek_mode="approximate")
+    return _DECODERS[key]
 
 
 def decode_video_frames(path: Path, indices: list[int], backend: str | None = None) -> np.ndarray:

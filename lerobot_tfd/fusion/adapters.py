@@ -16,6 +16,7 @@ import torch
 from torch import Tensor, nn
 
 from lerobot_tfd.encoders.base import ClipFeatures
+from lerobot_tfd.fusion.decoder import EncoderLayer
 
 
 class TemporalAdapter(nn.Module):
@@ -60,14 +61,8 @@ class SpatialAdapter(nn.Module):
         self.pos = nn.Parameter(
             torch.randn(1, num_patches, d_model) * 0.02
         )  # learned spatial position embedding
-        self.encoder = (
-            nn.TransformerEncoder(
-                nn.TransformerEncoderLayer(d_model, num_heads, dim_feedforward, dropout, batch_first=True),
-                num_layers=encoder_layers,
-                enable_nested_tensor=False,
-            )
-            if encoder_layers
-            else None
+        self.encoder = nn.ModuleList(
+            EncoderLayer(d_model, num_heads, dim_feedforward, dropout) for _ in range(encoder_layers)
         )
 
     def forward(self, feats: ClipFeatures, keyframe: Tensor) -> tuple[Tensor, Tensor]:
@@ -79,8 +74,6 @@ class SpatialAdapter(nn.Module):
             )
         key = dense[torch.arange(b, device=dense.device), keyframe.to(dense.device).long()]  # (B, P, D)
         h = self.proj(key)  # (B, P, d)
-        if (
-            self.encoder is not None
-        ):  # ResNet: adapt the conv map to patch-like tokens (positions in its input)
-            h = self.encoder(h + self.pos)
+        for layer in self.encoder:  # ResNet: adapt the conv map to patch-like tokens
+            h = layer(h, self.pos)
         return h, self.pos

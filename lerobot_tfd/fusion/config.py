@@ -1,11 +1,12 @@
 """Configuration of the Task Fusion Decoder, its adapters and its losses -- with the answers to the questions the
 paper leaves open (shared/reference "Decisions left open"):
 
-1. Depth and width: 6 layers (the authors' prototype: 1 + 5), post-norm, but DETR's width -- d_model 256,
-   8 heads, FFN 1024, dropout 0.1 -- instead of the prototype's 768/12/2048. TFD's SCOD half *is* a DETR
-   decoder, and at 256 the decoder stays small next to every encoder (the fusion step costs <= 15 % more than
-   the encoder with a linear head; `benchmarks/fusion_step.py`). `--decoder.d_model=768 --decoder.num_heads=12
-   --decoder.dim_feedforward=2048` gives the prototype.
+1. Depth and width: 4 post-norm layers of DETR's width -- d_model 256, 8 heads, FFN 1024, dropout 0.1 --
+   instead of the authors' prototype (6 layers of 768 / 12 heads / FFN 2048, for 2 tokens). TFD's SCOD half
+   *is* a DETR decoder; the width keeps the decoder small next to every encoder, and the depth keeps a fusion
+   step within 15 % of the encoder with a linear head even where the encoder is cheapest (ResNet-18 at 112 px
+   on a 2-core CPU: 6 layers cost 14-17 % there, 4 layers ~10 %; `benchmarks/fusion_step.py`). The
+   prototype: `--decoder.num_layers=6 --decoder.d_model=768 --decoder.num_heads=12 --decoder.dim_feedforward=2048`.
 2. `h_t` for image encoders: one global token per frame (ResNet: avg-pooled layer4, ViT: CLS), projected to
    d_model, with a *learned* temporal position embedding of T entries (appendix: "a learnable time positional
    encoding"). For the TimeSformer the appendix uses the single clip CLS token (`video_h_t="cls"`);
@@ -53,7 +54,7 @@ class FusionConfig:
     num_frames: int = 16
     d_model: int = 256
     num_heads: int = 8
-    num_layers: int = 6
+    num_layers: int = 4
     dim_feedforward: int = 1024
     dropout: float = 0.1
     norm_first: bool = False

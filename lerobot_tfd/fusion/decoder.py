@@ -20,6 +20,7 @@ token has its own class and box heads (`TokenwiseLinear`), not DETR's shared one
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from lerobot_tfd.fusion.config import FusionConfig
@@ -58,6 +59,47 @@ class TokenwiseMLP(nn.Module):
         return x
 
 
+class Attention(nn.Module):
+    """Multi-head attention, batch-first, on `scaled_dot_product_attention` (lean: the decoder's matrices are
+    small, so per-call overhead, not arithmetic, is what costs on a CPU)."""
+
+    def __init__(self, dim: int, num_heads: int, dropout: float = 0.0) -> None:
+        super().__init__()
+        self.num_heads, self.dropout = num_heads, dropout
+        self.q = nn.Linear(dim, dim)
+        self.k = nn.Linear(dim, dim)
+        self.v = nn.Linear(dim, dim)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, query: Tensor, key: Tensor, value: Tensor) -> Tensor:
+        """query (B, Nq, d), key / value (B, Nk, d) -> (B, Nq, d)."""
+        b, nq, d = query.shape
+        h = self.num_heads
+        q = self.q(query).view(b, nq, h, d // h).transpose(1, 2)  # (B, h, Nq, d/h)
+        k = self.k(key).view(b, key.shape[1], h, d // h).transpose(1, 2)
+        v = self.v(value).view(b, value.shape[1], h, d // h).transpose(1, 2)
+        out = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
+        return self.proj(out.transpose(1, 2).reshape(b, nq, d))
+
+
+class EncoderLayer(nn.Module):
+    """A post-norm transformer encoder layer (positions added to queries and keys), for ResNet maps."""
+
+    def __init__(self, dim: int, num_heads: int, dim_feedforward: int, dropout: float) -> None:
+        super().__init__()
+        self.attn = Attention(dim, num_heads, dropout)
+        self.ffn = nn.Sequential(
+            nn.Linear(dim, dim_feedforward), nn.ReLU(), nn.Dropout(dropout), nn.Linear(dim_feedforward, dim)
+        )
+        self.norm1, self.norm2 = nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.drop1, self.drop2 = nn.Dropout(dropout), nn.Dropout(dropout)
+
+    def forward(self, x: Tensor, pos: Tensor) -> Tensor:
+        qk = x + pos
+        x = self.norm1(x + self.drop1(self.attn(qk, qk, x)))
+        return self.norm2(x + self.drop2(self.ffn(x)))
+
+
 class FusionLayer(nn.Module):
     """One decoder layer: self-attention over all tokens, grouped cross-attention, feed-forward."""
 
@@ -66,9 +108,9 @@ class FusionLayer(nn.Module):
         d, h, p = cfg.d_model, cfg.num_heads, cfg.dropout
         self.n_time, self.n_space = n_time, n_space
         self.norm_first = cfg.norm_first
-        self.self_attn = nn.MultiheadAttention(d, h, dropout=p, batch_first=True)
-        self.cross_time = nn.MultiheadAttention(d, h, dropout=p, batch_first=True) if n_time else None
-        self.cross_space = nn.MultiheadAttention(d, h, dropout=p, batch_first=True) if n_space else None
+        self.self_attn = Attention(d, h, p)
+        self.cross_time = Attention(d, h, p) if n_time else None
+        self.cross_space = Attention(d, h, p) if n_space else None
         self.ffn = nn.Sequential(
             nn.Linear(d, cfg.dim_feedforward), nn.ReLU(), nn.Dropout(p), nn.Linear(cfg.dim_feedforward, d)
         )
@@ -77,20 +119,16 @@ class FusionLayer(nn.Module):
 
     def _self(self, z: Tensor, query_pos: Tensor) -> Tensor:
         qk = z + query_pos
-        return self.self_attn(qk, qk, z, need_weights=False)[0]
+        return self.self_attn(qk, qk, z)
 
     def _cross(self, z: Tensor, query_pos: Tensor, memory: dict[str, tuple[Tensor, Tensor]]) -> Tensor:
         parts = []
         if self.n_time:
             zt, mem, pos = z[:, : self.n_time], *memory["time"]
-            parts.append(
-                self.cross_time(zt + query_pos[:, : self.n_time], mem + pos, mem, need_weights=False)[0]
-            )
+            parts.append(self.cross_time(zt + query_pos[:, : self.n_time], mem + pos, mem))
         if self.n_space:
             zs, mem, pos = z[:, self.n_time :], *memory["space"]
-            parts.append(
-                self.cross_space(zs + query_pos[:, self.n_time :], mem + pos, mem, need_weights=False)[0]
-            )
+            parts.append(self.cross_space(zs + query_pos[:, self.n_time :], mem + pos, mem))
         return torch.cat(parts, dim=1)
 
     def forward(self, z: Tensor, query_pos: Tensor, memory: dict[str, tuple[Tensor, Tensor]]) -> Tensor:

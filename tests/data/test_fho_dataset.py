@@ -210,3 +210,27 @@ def test_empty_or_absent_splits(tmp_path):
     (tmp_path / "frames_jpeg").mkdir()
     with pytest.raises(ValueError, match=r"split 'val' is empty"):
         FHODataset(tmp_path, "val", tasks=("oscc",))
+
+
+def test_video_reading_in_dataloader_workers_after_the_parent_read(root):
+    """A decoder the parent opened must not be reused by forked workers (their demuxer state is shared)."""
+    from torch.utils.data import DataLoader
+
+    from lerobot_tfd.data.fho_dataset import fho_collate
+
+    ds = FHODataset(root, "train", num_frames=8, image_size=32, source="video", tasks=("oscc",))
+    ds[0]  # the parent opens (and caches) a decoder
+    loader = DataLoader(ds, batch_size=2, num_workers=2, collate_fn=fho_collate)
+    batches = list(loader)
+    assert sum(b["frames"].shape[0] for b in batches) == len(ds)
+
+
+def test_pyav_and_torchcodec_decode_the_same_frames(root):
+    from lerobot_tfd.data.frames import decode_video_frames
+
+    path = root / "full_scale" / f"{REAL_ROW['video_uid']}train.mp4"
+    wanted = [34, 100, 50, 157, 274, 34]
+    a = decode_video_frames(path, wanted, backend="torchcodec")
+    b = decode_video_frames(path, wanted, backend="pyav")
+    assert a.shape == (6, 48, 64, 3) and np.array_equal(a, b)
+    assert np.allclose([np.median(f) for f in a], [grey(n) for n in wanted], atol=3)

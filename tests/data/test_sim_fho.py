@@ -134,3 +134,23 @@ def test_bad_inputs(tmp_path):
     (tmp_path / "full" / "x").write_text("x")
     with pytest.raises(FileExistsError, match="exists; choose another --out or pass --overwrite=true"):
         synthesize(tiny(tmp_path / "full"))
+
+
+def test_the_trainer_trains_on_it(sim_root, tmp_path):
+    from lerobot_tfd.fusion import FusionConfig
+    from lerobot_tfd.train import DataConfig, TrainConfig, run
+
+    decoder = FusionConfig(num_frames=4, d_model=32, num_heads=4, num_layers=1, dim_feedforward=64)
+    cfg = TrainConfig(
+        encoder="r3m-resnet18",
+        decoder=decoder,
+        steps=2,
+        batch_size=2,
+        save_freq=2,
+        data=DataConfig(root=str(sim_root), image_size=64, num_workers=0),
+        output_dir=str(tmp_path / "r"),
+    )
+    encoder_dir = run(cfg)
+    summary = json.loads((tmp_path / "r" / "train_summary.json").read_text())
+    assert summary["steps"] == 2 and (encoder_dir / "model.safetensors").is_file()
+    assert summary["train_counts"]["positives"] == 1 and summary["validation"]["scod_frames"] == 3
