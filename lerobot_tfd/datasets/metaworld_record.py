@@ -41,15 +41,19 @@ class RecordConfig:
     Args:
         repo_id: dataset id (`namespace/name`), also its Hub repo when pushed.
         root: where to write it (default: LeRobot's cache, `$HF_LEROBOT_HOME/<repo_id>`). Must not exist.
-        suite: `metaworld` (Franka Kitchen and Adroit come with the downstream suite).
-        task: a MetaWorld v3 task, e.g. `drawer-open-v3`.
-        n_episodes: successful episodes to keep.
+        suite: `metaworld` (scripted experts), or `kitchen` / `adroit` (re-rendered Minari demonstrations,
+            `lerobot_tfd.datasets.minari_record`).
+        task: a MetaWorld v3 task (`drawer-open-v3`), a kitchen task (`sdoor_open`, ...) or `pen` / `relocate`.
+        n_episodes: successful episodes to keep (Minari: the first n episodes).
+        minari_dataset: the local Minari dataset id for the kitchen and adroit suites.
         max_attempts: rollouts to try before giving up (default 3 x n_episodes).
         cameras: MetaWorld camera names (corner, corner2, corner3, topview, behindGripper, gripperPOV).
         image_size: square image side (LeRobot's env: 480).
         render: `lerobot` (the env's look, shadows included) or `fast` (no shadows, ~6x cheaper on a CPU).
         seed: reset seed of the first rollout; rollout i uses seed + i.
         max_steps: cap on the steps of an episode (MetaWorld's limit is 500).
+        steps_after_success: keep recording the expert this many steps after its first success (0: end there,
+            as LeRobot's env does; the R3M protocol's 500-step episodes also show what follows success).
         video: store cameras as MP4 video (LeRobot's default codec) instead of PNG images in parquet.
         overwrite: replace an existing dataset at `root`.
         push_to_hub: upload the dataset to the Hub repo `repo_id` when done.
@@ -66,16 +70,41 @@ class RecordConfig:
     render: str = "lerobot"
     seed: int = 0
     max_steps: int = mw.MAX_EPISODE_STEPS
+    steps_after_success: int = 0
     video: bool = False
     overwrite: bool = False
     push_to_hub: bool = False
 
+    minari_dataset: str | None = None
+
     def __post_init__(self) -> None:
-        if self.suite != "metaworld":
-            raise ValueError(
-                f"`suite` {self.suite!r} is not supported by this recorder; expected 'metaworld'"
+        if self.suite not in ("metaworld", "kitchen", "adroit"):
+            raise ValueError(f"`suite` must be metaworld, kitchen or adroit; got {self.suite!r}")
+        if self.suite == "metaworld":
+            self.task = mw.check_task(self.task)
+            if self.minari_dataset:
+                raise ValueError(
+                    "`minari_dataset` is for the kitchen and adroit suites; MetaWorld demos come from experts"
+                )
+        else:
+            from lerobot_tfd.envs import suites
+
+            valid = suites.KITCHEN_TASKS if self.suite == "kitchen" else suites.ADROIT_TASKS
+            suites._check(self.task, list(valid), f"{self.suite} task")
+            if not self.minari_dataset:
+                raise ValueError(
+                    f"the {self.suite} suite records from a Minari dataset: pass --minari_dataset=<id> "
+                    "(e.g. D4RL/kitchen/complete-v2, D4RL/pen/human-v2)"
+                )
+            if self.cameras == ["corner2"]:  # the MetaWorld default: use the suite's first view
+                self.cameras = ["left"] if self.suite == "kitchen" else ["view_1"]
+            views = (
+                list(suites.KITCHEN_VIEWS) + ["left_cap", "right_cap"]
+                if self.suite == "kitchen"
+                else list(suites.ADROIT_TASKS[self.task].views)
             )
-        self.task = mw.check_task(self.task)
+            for cam in self.cameras:
+                suites._check(cam, views, f"{self.suite} view")
         if self.n_episodes < 1:
             raise ValueError(f"`n_episodes` must be >= 1, got {self.n_episodes}")
         if not self.cameras:
@@ -115,11 +144,13 @@ def dataset_features(cfg: RecordConfig) -> dict:
 
 
 def rollout_expert(
-    env: Any, renderer: mw.CameraRenderer, policy: Any, seed: int, max_steps: int
+    env: Any, renderer: mw.CameraRenderer, policy: Any, seed: int, max_steps: int, after_success: int = 0
 ) -> tuple[list[dict], bool]:
-    """One expert episode from reset seed `seed`: frames (images, state, action, reward, success) and success."""
+    """One expert episode from reset seed `seed`: frames (images, state, action, reward, success) and whether
+    it succeeded; it ends `after_success` steps after the first success (or at `max_steps`)."""
     obs = mw.reset_env(env, seed)
-    frames = []
+    frames: list[dict] = []
+    first_success = None
     for _ in range(max_steps):
         images = renderer.render_all()
         action = np.clip(policy.get_action(obs), -1.0, 1.0).astype(np.float32)
@@ -129,9 +160,11 @@ def rollout_expert(
         frames.append(
             {"images": images, "state": state, "action": action, "reward": float(reward), "success": success}
         )
-        if success or truncated:
-            return frames, success
-    return frames, False
+        if success and first_success is None:
+            first_success = len(frames)
+        if truncated or (first_success is not None and len(frames) >= first_success + after_success):
+            break
+    return frames, first_success is not None
 
 
 def record_metaworld(cfg: RecordConfig) -> Path:
@@ -168,7 +201,9 @@ def record_metaworld(cfg: RecordConfig) -> Path:
                 )
             seed = cfg.seed + attempt
             attempt += 1
-            frames, success = rollout_expert(env, renderer, policy, seed, cfg.max_steps)
+            frames, success = rollout_expert(
+                env, renderer, policy, seed, cfg.max_steps, cfg.steps_after_success
+            )
             if not success:
                 failed.append(seed)
                 bar.set_postfix(failed=len(failed))

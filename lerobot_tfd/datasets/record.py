@@ -8,11 +8,12 @@ import logging
 from lerobot.configs import parser
 
 from lerobot_tfd.datasets.metaworld_record import RecordConfig, record_metaworld
+from lerobot_tfd.datasets.minari_record import record_minari
 
 
 @parser.wrap()
 def record(cfg: RecordConfig) -> None:
-    root = record_metaworld(cfg)
+    root = record_metaworld(cfg) if cfg.suite == "metaworld" else record_minari(cfg)
     print(f"dataset written to {root}")
 
 

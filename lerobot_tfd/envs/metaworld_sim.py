@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import difflib
 import logging
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
@@ -110,27 +111,55 @@ def camera_id(model: Any, name: str) -> int:
     return cam
 
 
-class CameraRenderer:
-    """Offscreen RGB frames of a MetaWorld env from named cameras, flipped as LeRobot shows them.
+@dataclass(frozen=True)
+class FreeCamera:
+    """A camera the model does not have, given as MuJoCo's free-camera parameters (metres, degrees)."""
 
-    One OpenGL context serves every camera. Create it after any gymnasium renderer of the same process
-    has been used: a gymnasium renderer does not make its context current again once another exists.
+    lookat: tuple[float, float, float]
+    distance: float
+    azimuth: float
+    elevation: float
+
+
+class CameraRenderer:
+    """Offscreen RGB frames of a MuJoCo env (MetaWorld, Franka Kitchen, Adroit) from named cameras, flipped as
+    LeRobot shows MetaWorld's `corner2`.
+
+    `cameras` are model camera names, or a dict of view name -> model camera name | `FreeCamera`. One OpenGL
+    context serves every camera. Create it after any gymnasium renderer of the same process has been used: a
+    gymnasium renderer does not make its context current again once another exists.
     """
 
     def __init__(
         self,
         env: Any,
-        cameras: list[str] | tuple[str, ...] = ("corner2",),
+        cameras: list[str] | tuple[str, ...] | dict[str, str | FreeCamera] = ("corner2",),
         width: int = 480,
         height: int = 480,
         quality: RenderQuality = "fast",
+        model: Any = None,
+        data: Any = None,
     ) -> None:
         import mujoco
 
         if quality not in ("lerobot", "fast"):
             raise ValueError(f"`quality` must be 'lerobot' or 'fast', got {quality!r}")
-        model = env.model
-        self._cams = {name: camera_id(model, name) for name in cameras}
+        model = model if model is not None else env.model
+        self._data = data
+        views = cameras if isinstance(cameras, dict) else {name: name for name in cameras}
+        self._cams: dict[str, Any] = {}
+        self._flipped = set()
+        for view, source in views.items():
+            if isinstance(source, FreeCamera):
+                cam = mujoco.MjvCamera()
+                cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+                cam.lookat[:] = source.lookat
+                cam.distance, cam.azimuth, cam.elevation = source.distance, source.azimuth, source.elevation
+                self._cams[view] = cam
+            else:
+                self._cams[view] = camera_id(model, source)
+                if source in FLIPPED_CAMERAS:
+                    self._flipped.add(view)
         self.env = env
         self.quality = quality
         self.width, self.height = int(width), int(height)
@@ -151,9 +180,11 @@ class CameraRenderer:
     def render(self, camera: str | None = None) -> np.ndarray:
         """(height, width, 3) uint8 from `camera` (default: the first one)."""
         name = camera or next(iter(self._cams))
-        self._renderer.update_scene(self.env.data, camera=self._cams[name])
+        self._renderer.update_scene(
+            self._data if self._data is not None else self.env.data, camera=self._cams[name]
+        )
         image = self._renderer.render()
-        if name in FLIPPED_CAMERAS:
+        if name in self._flipped:
             image = image[::-1, ::-1]
         return np.ascontiguousarray(image)
 

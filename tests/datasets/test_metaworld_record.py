@@ -124,8 +124,10 @@ def test_bad_inputs_are_named(tmp_path):
         ValueError, match=r"Unknown MetaWorld task 'drawer-opn-v3'\. Did you mean drawer-open-v3"
     ):
         RecordConfig(task="drawer-opn-v3")
-    with pytest.raises(ValueError, match=r"`suite` 'kitchen' is not supported"):
-        RecordConfig(suite="kitchen")
+    with pytest.raises(ValueError, match=r"`suite` must be metaworld, kitchen or adroit"):
+        RecordConfig(suite="libero")
+    with pytest.raises(ValueError, match=r"the kitchen suite records from a Minari dataset"):
+        RecordConfig(suite="kitchen", task="sdoor_open")
     env = mw.make_metaworld_env("drawer-open-v3")
     with pytest.raises(
         ValueError, match=r"Unknown MetaWorld camera 'left_cap2'; valid cameras: topview, corner"

@@ -1,0 +1,236 @@
+"""The env plugins: gymnasium's checker, R3M's success rules, named errors, Minari demos, and real lerobot-eval runs."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+from lerobot.configs import FeatureType, PolicyFeature
+
+from lerobot_tfd.envs import suites
+from lerobot_tfd.envs.configs import AdroitEnvConfig, FrankaKitchenEnvConfig, TFDMetaworldEnvConfig
+from tests.minari_fixtures import write_minari
+
+BIN = Path(sys.executable).parent
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+ENVS = {
+    "metaworld": lambda: suites.TFDMetaworldEnv("drawer-open-v3", "left", 48),
+    "kitchen": lambda: suites.FrankaKitchenEnv("ldoor_open", "right", 48),
+    "pen": lambda: suites.AdroitEnv("pen", "top", 48),
+    "relocate": lambda: suites.AdroitEnv("relocate", "view_4", 48),
+}
+
+
+@pytest.mark.parametrize("name", list(ENVS))
+def test_gymnasium_env_checker_and_lerobot_contract(name):
+    env = ENVS[name]()
+    try:
+        check_env(env)
+        obs, info = env.reset(seed=3)
+        assert obs["pixels"].shape == (48, 48, 3) and obs["pixels"].dtype == np.uint8
+        assert obs["agent_pos"].shape == (env.proprio_dim,) and info == {"is_success": False}
+        assert env._max_episode_steps == {"metaworld": 500, "kitchen": 50, "pen": 100, "relocate": 200}[name]
+        assert isinstance(env.task_description, str) and env.task_description
+        _, _, terminated, truncated, info = env.step(env.action_space.sample())
+        assert "is_success" in info and not terminated and not truncated
+        again, _ = env.reset(seed=3)
+        assert np.array_equal(again["pixels"], obs["pixels"])  # seeded resets are reproducible
+    finally:
+        env.close()
+
+
+def test_success_rules():
+    pen = suites.AdroitEnv("pen", "view_1", 32)
+    pen._ensure()
+    hits = iter([True] * 21)
+    pen._step = lambda action: (np.zeros(45), 0.0, next(hits, False))  # goal reached on the first 21 steps
+    pen.reset(seed=0)
+    flags = [pen.step(np.zeros(24, dtype=np.float32))[4]["is_success"] for _ in range(22)]
+    assert flags[:20] == [False] * 20 and flags[20]  # R3M: achieved for more than 20 steps
+    pen.close()
+
+    mw_env = suites.TFDMetaworldEnv("drawer-open-v3", "top", 32)
+    mw_env.reset(seed=0)
+    mw_env._step = lambda action: (np.zeros(39), 0.0, True)  # "successful" at every step
+    flags = []
+    for _ in range(500):
+        flags.append(mw_env.step(np.zeros(4, dtype=np.float32))[4]["is_success"])
+    assert not any(flags[:-1]) and flags[-1]  # R3M: the success flag at the final step only
+    mw_env.close()
+
+    kitchen = suites.FrankaKitchenEnv("micro_open", "left", 32)
+    kitchen.reset(seed=0)
+    sim = kitchen._sim
+    sim.data.qpos[kitchen._qpos_adr] = -1.25  # the microwave at R3M's goal
+    _, _, achieved = kitchen._step(np.zeros(9, dtype=np.float32))
+    assert achieved
+    assert kitchen.goal == -1.25 and kitchen.joint == "microwave"
+    kitchen.close()
+
+
+def test_unknown_names_list_the_valid_ones():
+    with pytest.raises(ValueError, match=r"Unknown Franka Kitchen task 'sdoor'.*Did you mean sdoor_open"):
+        FrankaKitchenEnvConfig(task="sdoor")
+    with pytest.raises(
+        ValueError, match=r"Unknown MetaWorld view 'left_cap2'.*Valid: left, right, top, corner"
+    ):
+        TFDMetaworldEnvConfig(camera="left_cap2")
+    with pytest.raises(
+        ValueError, match=r"Unknown Adroit relocate view 'view_2'.*Valid: view_1, view_4, top"
+    ):
+        suites.AdroitEnv("relocate", "view_2")
+    with pytest.raises(ValueError, match=r"Unknown MetaWorld task 'hamer-v3'"):
+        TFDMetaworldEnvConfig(task="hamer-v3")
+    with pytest.raises(ValueError, match=r"different action sizes"):
+        AdroitEnvConfig(task="pen,relocate")
+
+
+# ------------------------------------------------------------------------------------------------- Minari demos
+@pytest.fixture(scope="module")
+def minari_root(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("minari")
+    write_minari(root, "test/kitchen/tiny-v0", "FrankaKitchen-v1", tasks_to_complete=["microwave"])
+    write_minari(root, "test/pen/tiny-v0", "AdroitHandPen-v1")
+    return root
+
+
+@pytest.mark.parametrize(
+    "suite, task, dataset, cameras, proprio",
+    [
+        ("kitchen", "micro_open", "test/kitchen/tiny-v0", ["left", "right"], 9),
+        ("adroit", "pen", "test/pen/tiny-v0", ["top"], 24),
+    ],
+)
+def test_minari_demos_are_re_rendered(
+    minari_root, tmp_path, monkeypatch, suite, task, dataset, cameras, proprio
+):
+    import minari
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_tfd.datasets.metaworld_record import RecordConfig
+    from lerobot_tfd.datasets.minari_record import record_minari
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(minari_root))
+    root = record_minari(
+        RecordConfig(
+            suite=suite,
+            task=task,
+            minari_dataset=dataset,
+            cameras=cameras,
+            image_size=48,
+            render="fast",
+            root=str(tmp_path / "demos"),
+            repo_id=f"local/{suite}",
+        )
+    )
+    ds = LeRobotDataset(f"local/{suite}", root=root)
+    source = minari.load_dataset(dataset)
+    episodes = list(source.iterate_episodes())
+    assert ds.num_episodes == 2 and ds.num_frames == sum(len(e) for e in episodes)
+    keys = ["observation.image"] if len(cameras) == 1 else [f"observation.images.{c}" for c in cameras]
+    assert ds.meta.camera_keys == keys
+    first = ds[0]
+    assert first["observation.state"].shape == (proprio,)
+    obs0 = episodes[0].observations["observation"][0] if suite == "kitchen" else episodes[0].observations[0]
+    np.testing.assert_allclose(first["observation.state"].numpy(), obs0[:proprio], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(first["action"].numpy(), episodes[0].actions[0], rtol=1e-6, atol=1e-6)
+    # replayed states: frames follow the recorded motion, so consecutive frames differ
+    assert not torch.equal(ds[0][keys[0]], ds[5][keys[0]])
+
+
+def test_minari_errors(minari_root, tmp_path, monkeypatch):
+    from lerobot_tfd.datasets.metaworld_record import RecordConfig
+    from lerobot_tfd.datasets.minari_record import record_minari
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(minari_root))
+    with pytest.raises(ValueError, match=r"recorded in AdroitHandPen-v1, not in FrankaKitchen"):
+        record_minari(
+            RecordConfig(
+                suite="kitchen",
+                task="sdoor_open",
+                minari_dataset="test/pen/tiny-v0",
+                root=str(tmp_path / "a"),
+                image_size=32,
+            )
+        )
+    with pytest.raises(FileNotFoundError, match=r"'D4RL/relocate/human-v2' is not available locally"):
+        record_minari(
+            RecordConfig(
+                suite="adroit",
+                task="relocate",
+                minari_dataset="D4RL/relocate/human-v2",
+                root=str(tmp_path / "b"),
+                image_size=32,
+            )
+        )
+
+
+# ------------------------------------------------------------------------------------------------- lerobot-eval
+def _untrained_policy(path: Path, size: int, proprio: int, action: int) -> Path:
+    from lerobot_tfd.policies.tfd_bc import TFDBCConfig, TFDBCPolicy, make_tfd_bc_pre_post_processors
+
+    cfg = TFDBCConfig(
+        device="cpu",
+        push_to_hub=False,
+        encoder_image_size=size,
+        input_features={
+            "observation.image": PolicyFeature(FeatureType.VISUAL, (3, size, size)),
+            "observation.state": PolicyFeature(FeatureType.STATE, (proprio,)),
+        },
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (action,))},
+    )
+    policy = TFDBCPolicy(cfg)
+    stats = {
+        "observation.state": {"mean": torch.zeros(proprio), "std": torch.ones(proprio)},
+        "action": {"mean": torch.zeros(action), "std": torch.ones(action)},
+    }
+    pre, post = make_tfd_bc_pre_post_processors(cfg, stats)
+    policy.save_pretrained(path)
+    pre.save_pretrained(path)
+    post.save_pretrained(path)
+    return path
+
+
+@pytest.mark.parametrize(
+    "env_type, task, camera, proprio, steps",
+    [
+        ("franka_kitchen", "sdoor_open", "left", 9, 50),
+        ("adroit", "pen", "view_4", 24, 100),
+        ("tfd_metaworld", "drawer-open-v3", "top", 4, 500),
+    ],
+)
+def test_lerobot_eval_runs_each_env_type(tmp_path, env_type, task, camera, proprio, steps):
+    policy = _untrained_policy(
+        tmp_path / "policy", 48, proprio, proprio if env_type != "tfd_metaworld" else 4
+    )
+    env = dict(os.environ, MUJOCO_GL="osmesa", PYOPENGL_PLATFORM="osmesa", HF_HUB_OFFLINE="1")
+    out = subprocess.run(
+        [
+            str(BIN / "lerobot-eval"),
+            f"--policy.path={policy}",
+            "--policy.device=cpu",
+            f"--env.type={env_type}",
+            f"--env.task={task}",
+            f"--env.camera={camera}",
+            "--env.image_size=48",
+            "--eval.n_episodes=1",
+            "--eval.batch_size=1",
+            f"--output_dir={tmp_path / 'eval'}",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=900,
+    )
+    assert out.returncode == 0, out.stderr[-4000:]
+    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 1 and info["per_task"][0]["task_group"] == task
+    assert 0.0 <= info["overall"]["pc_success"] <= 100.0
