@@ -192,8 +192,13 @@ def _sim(task: str, cfg: SynthConfig) -> tuple[Any, Any, Any]:
     return _WORKER["env"], _WORKER["policy"], _WORKER["renderer"]
 
 
-def simulate(job: RolloutJob, cfg: SynthConfig) -> dict:
-    """Run one rollout; returns its frames and per-step labels (or a reason it was discarded)."""
+def simulate(job: RolloutJob, cfg: SynthConfig, stride: int = 1) -> dict:
+    """Run one rollout; returns its frames and per-step labels (or a reason it was discarded).
+
+    `stride` > 1 renders (and boxes) only every `stride`-th step -- the physics and the labels still run at
+    every step; `steps` holds the step of each frame and `frame_boxes` its boxes. The SCOD keyframe boxes
+    (`boxes`) need every step and are only made with `stride=1`.
+    """
     from lerobot_tfd.envs import metaworld_sim as mw
 
     env, policy, renderer = _sim(job.task, cfg)
@@ -202,13 +207,15 @@ def simulate(job: RolloutJob, cfg: SynthConfig) -> dict:
     model = env.model
     start_state = mw.object_state(model, env.data)
     gripper, obj = mw.gripper_bodies(model), mw.object_bodies(model)
-    frames, disp, boxes, success_at = [], [], [], None
+    frames, steps, disp, boxes, success_at = [], [], [], [], None
     wander = int(rng.integers(cfg.wander_steps[0], cfg.wander_steps[1] + 1))
     target, post_left = None, cfg.post_steps
     for t in range(mw.MAX_EPISODE_STEPS):
-        frames.append(renderer.render())
         disp.append(float(np.abs(mw.object_state(model, env.data) - start_state).max(initial=0.0)))
-        if not job.perturbed:
+        if t % stride == 0:
+            frames.append(renderer.render())
+            steps.append(t)
+        if not job.perturbed and t % stride == 0:
             found = [
                 (label, *box)
                 for label, bodies in (("right_hand", gripper), ("object_of_change", obj))
@@ -234,7 +241,14 @@ def simulate(job: RolloutJob, cfg: SynthConfig) -> dict:
         if truncated or (job.perturbed and t >= wander + cfg.window * 2):
             break
     disp_arr = np.array(disp)
-    result = {"job": job, "frames": np.stack(frames), "disp": disp_arr, "wander": wander}
+    result = {
+        "job": job,
+        "frames": np.stack(frames),
+        "steps": np.array(steps),
+        "disp": disp_arr,
+        "wander": wander,
+        "frame_boxes": boxes,
+    }
     if job.perturbed:
         if disp_arr.max() > MOVE_EPS:
             result["discard"] = f"perturbed rollout moved the object by {disp_arr.max():.3f}"
@@ -246,6 +260,8 @@ def simulate(job: RolloutJob, cfg: SynthConfig) -> dict:
         return result
     result["pnr"] = int(np.argmax(disp_arr >= cfg.pnr_fraction * disp_arr.max()))
     result["contact"] = int(np.argmax(disp_arr > MOVE_EPS))
+    if stride != 1:
+        return result
     result["boxes"] = {
         kind: (frame, boxes[frame])
         for kind, frame in _scod_frames(result["pnr"], len(frames), cfg.window).items()
