@@ -69,11 +69,13 @@ class SuiteEnvConfig(EnvConfig):
 @dataclass
 class TFDMetaworldEnvConfig(SuiteEnvConfig):
     """MetaWorld 3, R3M protocol: `camera` left | right | top (or a MetaWorld camera name), 500 steps, success
-    at the final step (`success=any` gives LeRobot's first-success rule)."""
+    at the final step (`success=any` gives LeRobot's first-success rule). `episode_length` shortens episodes
+    (unlike LeRobot's own `metaworld` env, which ignores it); null keeps the protocol's 500."""
 
     task: str = "drawer-open-v3"
     fps: int = 80
     success: str = "final"
+    episode_length: int | None = None
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
 
@@ -84,7 +86,9 @@ class TFDMetaworldEnvConfig(SuiteEnvConfig):
         suites.metaworld_camera(self.camera)
 
     def _make(self, task: str) -> gym.Env:
-        return suites.TFDMetaworldEnv(task, self.camera, self.image_size, self.render_quality, self.success)
+        return suites.TFDMetaworldEnv(
+            task, self.camera, self.image_size, self.render_quality, self.success, self.episode_length
+        )
 
 
 @EnvConfig.register_subclass("franka_kitchen")

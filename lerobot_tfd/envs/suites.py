@@ -228,12 +228,20 @@ class TFDMetaworldEnv(SuiteEnv):
         image_size: int = 224,
         render_quality: str = "fast",
         success: str = "final",
+        episode_length: int | None = None,
     ) -> None:
         task = mw.check_task(task)
         if success not in ("final", "any"):
             raise ValueError(
                 f"`success` must be 'final' (R3M) or 'any' (LeRobot's metaworld), got {success!r}"
             )
+        if episode_length is not None:
+            if not 1 <= episode_length <= mw.MAX_EPISODE_STEPS:
+                raise ValueError(
+                    f"`episode_length` must be in [1, {mw.MAX_EPISODE_STEPS}] (MetaWorld's max_path_length), "
+                    f"got {episode_length}"
+                )
+            self.horizon = int(episode_length)
         self.raw_camera = metaworld_camera(camera)
         self.success_rule = success
         super().__init__(task, camera, image_size, render_quality)

@@ -66,6 +66,20 @@ def test_success_rules():
     assert not any(flags[:-1]) and flags[-1]  # R3M: the success flag at the final step only
     mw_env.close()
 
+    short = suites.TFDMetaworldEnv("drawer-open-v3", "top", 32, episode_length=3)
+    short.reset(seed=0)
+    short._step = lambda action: (np.zeros(39), 0.0, True)
+    steps = [short.step(np.zeros(4, dtype=np.float32)) for _ in range(3)]
+    assert short._max_episode_steps == 3
+    assert [s[3] for s in steps] == [False, False, True] and [s[4]["is_success"] for s in steps] == [
+        False,
+        False,
+        True,
+    ]
+    short.close()
+    with pytest.raises(ValueError, match="episode_length"):
+        suites.TFDMetaworldEnv("drawer-open-v3", "top", 32, episode_length=501)
+
     kitchen = suites.FrankaKitchenEnv("micro_open", "left", 32)
     kitchen.reset(seed=0)
     sim = kitchen._sim

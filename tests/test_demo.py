@@ -1,0 +1,126 @@
+"""`lerobot-tfd-demo`: the whole pipeline at the tiny budget as real subprocesses, its report checked against
+the files the steps wrote, resume and refusal rules, and a failing step's message."""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import re
+import subprocess
+import sys
+from collections import namedtuple
+from pathlib import Path
+
+import pytest
+
+from lerobot_tfd.demo import STEPS, DemoConfig, DemoError, plan, run_demo
+from lerobot_tfd.report import eval_successes, wilson_ci
+
+BIN = Path(sys.executable).parent
+
+
+def _demo(*args: str, timeout: int = 1200) -> subprocess.CompletedProcess:
+    env = dict(os.environ, MUJOCO_GL="osmesa", PYOPENGL_PLATFORM="osmesa", HF_HUB_OFFLINE="1")
+    return subprocess.run(
+        [str(BIN / "lerobot-tfd-demo"), *args], capture_output=True, text=True, env=env, timeout=timeout
+    )
+
+
+@pytest.mark.slow
+def test_tiny_demo_end_to_end(tmp_path):
+    out = tmp_path / "demo"
+    proc = _demo(f"--output_dir={out}", "--budget=tiny")
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    for k, name in enumerate(STEPS, start=1):
+        assert f"[{k}/{len(STEPS)}] {name}" in proc.stdout
+    report = json.loads((out / "report.json").read_text())
+
+    # success rates: exactly what lerobot-eval wrote
+    for label in ("base", "tfd"):
+        info = json.loads((out / f"eval_{label}" / "eval_info.json").read_text())
+        flags = eval_successes(info)
+        s = report["success"][label]
+        assert (s["successes"], s["episodes"]) == (sum(flags), len(flags)) == (sum(flags), 2)
+        assert s["ci95"] == pytest.approx(list(wilson_ci(sum(flags), len(flags))))
+        assert s["rate"] * 100 == pytest.approx(info["overall"]["pc_success"])
+    # perception: the fine-tuning's own validation
+    val = json.loads((out / "finetune" / "train_summary.json").read_text())["validation"]
+    assert report["perception"]["oscc_accuracy"] == val["oscc_accuracy"]
+    assert report["perception"]["pnr_error_exact_s"] == val["pnr_error_exact_s"]
+    # analysis: the analysis step's metrics
+    metrics = json.loads((out / "analysis" / "metrics.json").read_text())
+    for label in ("base", "tfd"):
+        a, e = report["analysis"][label], metrics["encoders"][label]
+        assert a["cam_mass"] == e["cam_mass"]["mean"] and a["uniform_floor"] == e["cam_mass"]["floor"]
+        assert a["probe_balanced_accuracy"] == e["separability"]["probe_balanced_accuracy"]
+        assert a["silhouette"] == e["separability"]["silhouette"]
+
+    md = (out / "report.md").read_text()
+    for label in ("base", "tfd"):
+        s = report["success"][label]
+        assert f"| tfd_bc on {label} | {s['successes']} / {s['episodes']} | {s['rate']:.3f} |" in md
+        assert f"{report['analysis'][label]['cam_mass']:.3f} [" in md
+    assert f"| {val['oscc_accuracy']:.3f} |" in md
+    images = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md)
+    assert {"training_curves.png", "analysis/gradcam.png", "analysis/tsne.png"} <= set(images)
+    html = (out / "report.html").read_text()
+    inlined = re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', html)
+    assert len(inlined) == len(images)
+    assert all(base64.b64decode(b)[:8] == b"\x89PNG\r\n\x1a\n" for b in inlined)
+    assert "lerobot-tfd-train --encoder=r3m-resnet18" in md and "accelerate launch" in md
+
+    # --resume with the same settings keeps every finished step and rewrites the report
+    again = _demo(f"--output_dir={out}", "--budget=tiny", "--resume=true")
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert again.stdout.count("done earlier, kept") == len(STEPS) - 1
+    assert json.loads((out / "report.json").read_text())["success"] == report["success"]
+    # ... and refuses otherwise
+    refused = _demo(f"--output_dir={out}", "--budget=tiny")
+    assert refused.returncode != 0 and "holds a demo run already" in refused.stderr
+    other = _demo(f"--output_dir={out}", "--budget=tiny", "--resume=true", "--seed=1")
+    assert other.returncode != 0 and "seed: 0 there, 1 now" in other.stderr
+
+
+def test_failing_step_names_its_log_and_rerun_command(tmp_path):
+    empty = tmp_path / "no_fho"
+    empty.mkdir()
+    out = tmp_path / "demo"
+    proc = _demo(f"--output_dir={out}", "--budget=tiny", f"--fho_root={empty}", timeout=600)
+    assert proc.returncode != 0
+    assert "step `finetune`" in proc.stderr and f"{out / 'logs' / 'finetune.log'}" in proc.stderr
+    assert "rerun the step alone: lerobot-tfd-train --encoder=r3m-resnet18" in proc.stderr
+    assert "--resume=true" in proc.stderr
+    assert (out / "logs" / "finetune.log").read_text().startswith("$ lerobot-tfd-train")
+    assert (out / "demo.json").exists() and not (out / "steps" / "finetune.json").exists()
+
+
+def test_output_dir_and_disk_are_checked(tmp_path, monkeypatch):
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("someone else's")
+    with pytest.raises(DemoError, match="not empty and holds no demo run"):
+        run_demo(DemoConfig(output_dir=str(foreign), budget="tiny"), echo=False)
+    assert (foreign / "notes.txt").read_text() == "someone else's"
+
+    Usage = namedtuple("Usage", "total used free")
+    monkeypatch.setattr("shutil.disk_usage", lambda _p: Usage(10**12, 10**12, 10**8))
+    with pytest.raises(DemoError, match=r"not enough disk for the `default` budget: 0\.10 GB free"):
+        run_demo(DemoConfig(output_dir=str(tmp_path / "new")), echo=False)
+    assert not (tmp_path / "new").exists()
+
+
+def test_plan_uses_the_real_clis_with_one_seed(tmp_path):
+    steps = plan(DemoConfig(output_dir=str(tmp_path), budget="default", seed=7))
+    assert [s.name for s in steps] == STEPS[:-1]
+    programs = [Path(s.argv[0]).name for s in steps]
+    assert programs == ["lerobot-tfd-synth", "lerobot-tfd-train", "lerobot-tfd-record", "lerobot-train",
+                        "lerobot-train", "lerobot-eval", "lerobot-eval", "lerobot-tfd-analyze"]  # fmt: skip
+    for s in steps[:5] + steps[-1:]:
+        assert "--seed=7" in s.argv, s.name
+    bc_base, bc_tfd = steps[3].argv, steps[4].argv
+    diff = set(bc_base) ^ set(bc_tfd)  # same data, seed and budget: only the encoder and the output differ
+    assert diff and all("encoder" in a or "output_dir" in a for a in diff), diff
+    assert "--env.type=tfd_metaworld" in steps[5].argv and "--seed=100007" in steps[5].argv
+    with pytest.raises(ValueError, match="unknown `steps`"):
+        DemoConfig(steps=["nope"])
