@@ -116,6 +116,28 @@ def _cap(frames: AnalysisFrames, max_frames: int | None) -> AnalysisFrames:
     return frames.subset(np.concatenate(keep))
 
 
+def _join(
+    images: list[np.ndarray],
+    after: list[np.ndarray],
+    frame_index: list[np.ndarray],
+    names: list[str],
+    boxes: list,
+    source: str,
+    max_frames: int | None,
+) -> AnalysisFrames:
+    """One `AnalysisFrames` from per-episode arrays (episode e = the e-th entry), capped at `max_frames`."""
+    frames = AnalysisFrames(
+        images=np.concatenate(images),
+        episode=np.concatenate([np.full(len(x), e) for e, x in enumerate(images)]),
+        after=np.concatenate(after),
+        frame_index=np.concatenate(frame_index),
+        episode_names=names,
+        boxes=boxes,
+        source=source,
+    )
+    return _cap(frames, max_frames)
+
+
 # ------------------------------------------------------------------------------------------ simulated
 def simulated_episodes(
     tasks: list[str],
@@ -140,7 +162,7 @@ def simulated_episodes(
     total_steps_guess = 190  # wander (60-90) + expert (~70) + post (24): only sets the render stride
     n_episodes = len(cfg.tasks) * episodes_per_task
     stride = 1 if max_frames is None else max(1, (n_episodes * total_steps_guess) // max_frames)
-    images, episode, after, frame_index, boxes, names = [], [], [], [], [], []
+    images, after, frame_index, boxes, names = [], [], [], [], []
     for task in cfg.tasks:
         made, attempt = 0, 0
         while made < episodes_per_task:
@@ -156,28 +178,18 @@ def simulated_episodes(
             if "discard" in result:
                 logger.info("held-out rollout %s discarded: %s", job.video_uid, result["discard"])
                 continue
-            e = len(names)
             names.append(job.video_uid)
             steps = result["steps"]
             images.append(result["frames"])
-            episode.append(np.full(len(steps), e))
             after.append(steps >= result["pnr"])
             frame_index.append(steps)
             boxes += [[tuple(b[1:]) for b in found] for found in result["frame_boxes"]]
             made += 1
-    frames = AnalysisFrames(
-        images=np.concatenate(images),
-        episode=np.concatenate(episode),
-        after=np.concatenate(after),
-        frame_index=np.concatenate(frame_index),
-        episode_names=names,
-        boxes=boxes,
-        source=(
-            f"{len(names)} held-out simulated rollouts ({', '.join(cfg.tasks)}; camera {camera}, {image_size}px, "
-            f"every {stride} steps; split `analysis`, seed {seed}); before/after = the rollout's PNR"
-        ),
+    source = (
+        f"{len(names)} held-out simulated rollouts ({', '.join(cfg.tasks)}; camera {camera}, {image_size}px, "
+        f"every {stride} steps; split `analysis`, seed {seed}); before/after = the rollout's PNR"
     )
-    return _cap(frames, max_frames)
+    return _join(images, after, frame_index, names, boxes, source, max_frames)
 
 
 # ------------------------------------------------------------------------------------------------ FHO
@@ -211,27 +223,18 @@ def fho_frames(
             ]
     store = open_store(root, source)
     per_clip = None if max_frames is None else max(2, max_frames // len(clips))
-    images, episode, after, frame_index, boxes, names = [], [], [], [], [], []
-    for e, clip in enumerate(clips):
+    images, after, frame_index, boxes, names = [], [], [], [], []
+    for clip in clips:
         wanted = list(range(clip.start_frame, clip.end_frame + 1))
         if per_clip is not None:
             wanted = [wanted[i] for i in spread(len(wanted), per_clip)]
         images.append(store.read_oscc(clip, wanted))
         names.append(clip.unique_id)
-        episode.append(np.full(len(wanted), e))
         after.append(np.array(wanted) >= clip.pnr_frame)
         frame_index.append(np.array(wanted))
         boxes += [scod_boxes.get((clip.video_uid, f)) for f in wanted]
-    frames = AnalysisFrames(
-        images=np.concatenate(images),
-        episode=np.concatenate(episode),
-        after=np.concatenate(after),
-        frame_index=np.concatenate(frame_index),
-        episode_names=names,
-        boxes=boxes,
-        source=f"{len(clips)} state-change windows of {oscc_path}; before/after = the window's PNR frame",
-    )
-    return _cap(frames, max_frames)
+    source = f"{len(clips)} state-change windows of {oscc_path}; before/after = the window's PNR frame"
+    return _join(images, after, frame_index, names, boxes, source, max_frames)
 
 
 # ------------------------------------------------------------------------------------------ LeRobot
