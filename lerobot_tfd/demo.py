@@ -54,7 +54,7 @@ BUDGETS: dict[str, dict] = {
                   "image_size": 112, "window": 32},
         "finetune": {"image_size": 112, "num_frames": 8, "steps": 250, "batch_size": 4, "lr": 1e-4, "log_freq": 25},
         "record": {"n_episodes": 10, "image_size": 112},
-        "bc": {"steps": 1500, "batch_size": 32, "log_freq": 100},
+        "bc": {"steps": 1000, "batch_size": 32, "log_freq": 100},
         "eval": {"n_episodes": 10, "batch_size": 5, "episode_length": None},
         "analysis": {"tasks": ["drawer-open-v3", "button-press-topdown-v3", "door-open-v3", "window-open-v3"],
                      "episodes_per_task": 2, "max_frames": 200, "n_boot": 2000},
