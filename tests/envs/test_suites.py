@@ -237,6 +237,8 @@ def test_lerobot_eval_runs_each_env_type(tmp_path, env_type, task, camera, propr
             "--env.image_size=48",
             "--eval.n_episodes=1",
             "--eval.batch_size=1",
+            # MetaWorld's full 500-step horizon runs in test_benchmark; a short episode is enough here
+            *(["--env.episode_length=100"] if env_type == "tfd_metaworld" else []),
             f"--output_dir={tmp_path / 'eval'}",
         ],
         capture_output=True,
