@@ -100,8 +100,8 @@ def training_speed(steps: int, root: Path | None) -> dict:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import make_policy
     from lerobot.scripts.lerobot_train import update_policy
-    from lerobot.utils.logging_utils import AverageMeter, MetricsTracker
 
+    from lerobot_tfd.benchmark import train_tracker
     from lerobot_tfd.datasets.metaworld_record import RecordConfig, record_metaworld
     from lerobot_tfd.policies.tfd_bc import TFDBCConfig, make_tfd_bc_pre_post_processors
 
@@ -137,17 +137,7 @@ def training_speed(steps: int, root: Path | None) -> dict:
         pre, _ = make_tfd_bc_pre_post_processors(policy.config, dataset.meta.stats)
         ready = [pre(dict(b)) for b in batches]
         optimizer = torch.optim.Adam(policy.get_optim_params(), lr=1e-3)
-        tracker = MetricsTracker(
-            32,
-            dataset.num_frames,
-            dataset.num_episodes,
-            {
-                "loss": AverageMeter("loss"),
-                "grad_norm": AverageMeter("grdn"),
-                "lr": AverageMeter("lr"),
-                "update_s": AverageMeter("updt_s"),
-            },
-        )
+        tracker = train_tracker(32, dataset)
         if use_cache:  # warm: one pass over every frame of the dataset
             with torch.no_grad():
                 for b in torch.utils.data.DataLoader(dataset, batch_size=64, num_workers=0):

@@ -212,6 +212,19 @@ def make_eval_envs(cfg: BenchmarkConfig, task: str, view: str) -> tuple[Any, Any
 
 
 # ---------------------------------------------------------------------------------------------- one run
+def train_tracker(batch_size: int, dataset: Any) -> Any:
+    """The `MetricsTracker` that LeRobot's `update_policy` fills (loss, grad norm, lr, update time)."""
+    from lerobot.utils.logging_utils import AverageMeter, MetricsTracker
+
+    meters = {
+        "loss": AverageMeter("loss"),
+        "grad_norm": AverageMeter("grdn"),
+        "lr": AverageMeter("lr"),
+        "update_s": AverageMeter("updt_s"),
+    }
+    return MetricsTracker(batch_size, dataset.num_frames, dataset.num_episodes, meters)
+
+
 def run_one(
     cfg: BenchmarkConfig,
     encoder: str,
@@ -230,7 +243,6 @@ def run_one(
     from lerobot.policies.factory import make_policy
     from lerobot.scripts.lerobot_eval import eval_policy_all
     from lerobot.scripts.lerobot_train import update_policy
-    from lerobot.utils.logging_utils import AverageMeter, MetricsTracker
 
     from lerobot_tfd.policies.tfd_bc import TFDBCConfig, TFDBCPolicy, make_tfd_bc_pre_post_processors
 
@@ -266,17 +278,7 @@ def run_one(
         torch.set_rng_state(load_file(str(ckpt / "rng_state.safetensors"))["torch"])
         logger.info("resuming %s %s %s seed %d at step %d", label, task, view, seed, state["step"])
     accelerator = Accelerator(cpu=device == "cpu")
-    tracker = MetricsTracker(
-        cfg.batch_size,
-        dataset.num_frames,
-        dataset.num_episodes,
-        {
-            "loss": AverageMeter("loss"),
-            "grad_norm": AverageMeter("grdn"),
-            "lr": AverageMeter("lr"),
-            "update_s": AverageMeter("updt_s"),
-        },
-    )
+    tracker = train_tracker(cfg.batch_size, dataset)
     step = state["step"]
     gen = torch.Generator().manual_seed(seed * 1_000_003 + step)
     loader = torch.utils.data.DataLoader(

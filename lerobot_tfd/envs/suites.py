@@ -125,7 +125,8 @@ def _make_gymnasium_robotics(env_id: str, **kwargs: Any) -> Any:
 
 class SuiteEnv(gym.Env):
     """Shared mechanics: lazy simulator creation (safe in AsyncVectorEnv workers), one camera, horizon and
-    success counting. Subclasses provide `_build`, `_reset`, `_step` and `_proprio`."""
+    success counting. Subclasses provide `_build`, `_step` and `_proprio` (and `_reset` where the simulator is not
+    a gymnasium env)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
     horizon: int
@@ -154,7 +155,20 @@ class SuiteEnv(gym.Env):
         raise NotImplementedError
 
     def _reset(self, seed: int | None) -> Any:
-        raise NotImplementedError
+        """A gymnasium simulator's reset; MetaWorld overrides it."""
+        obs, _ = self._sim.reset(seed=seed)
+        return obs
+
+    def _camera_renderer(self, env: Any, raw_camera: str, **sim: Any) -> mw.CameraRenderer:
+        """This env's one camera (`raw_camera` in the simulator) at its image size and render quality."""
+        return mw.CameraRenderer(
+            env,
+            {self.camera: raw_camera},
+            self.image_size,
+            self.image_size,
+            quality=self.render_quality,
+            **sim,
+        )
 
     def _step(self, action: np.ndarray) -> tuple[Any, float, bool]:
         """-> (raw observation, reward, goal achieved at this step)."""
@@ -249,9 +263,7 @@ class TFDMetaworldEnv(SuiteEnv):
 
     def _build(self) -> tuple[Any, mw.CameraRenderer]:
         env = mw.make_metaworld_env(self.task)
-        return env, mw.CameraRenderer(
-            env, {self.camera: self.raw_camera}, self.image_size, self.image_size, quality=self.render_quality
-        )
+        return env, self._camera_renderer(env, self.raw_camera)
 
     def _reset(self, seed: int | None) -> Any:
         return mw.reset_env(self._sim, seed)
@@ -303,20 +315,7 @@ class FrankaKitchenEnv(SuiteEnv):
         self._qpos_adr = int(
             env.model.jnt_qposadr[mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_JOINT, self.joint)]
         )
-        renderer = mw.CameraRenderer(
-            env,
-            {self.camera: self.raw_camera},
-            self.image_size,
-            self.image_size,
-            quality=self.render_quality,
-            model=env.model,
-            data=env.data,
-        )
-        return env, renderer
-
-    def _reset(self, seed: int | None) -> Any:
-        obs, _ = self._sim.reset(seed=seed)
-        return obs
+        return env, self._camera_renderer(env, self.raw_camera, model=env.model, data=env.data)
 
     def _step(self, action: np.ndarray) -> tuple[Any, float, bool]:
         obs, _, _, _, _ = self._sim.step(action.astype(np.float64))
@@ -343,20 +342,7 @@ class AdroitEnv(SuiteEnv):
 
     def _build(self) -> tuple[Any, mw.CameraRenderer]:
         env = _make_gymnasium_robotics(self.spec_.env_id)
-        renderer = mw.CameraRenderer(
-            env,
-            {self.camera: self.spec_.views[self.camera]},
-            self.image_size,
-            self.image_size,
-            quality=self.render_quality,
-            model=env.model,
-            data=env.data,
-        )
-        return env, renderer
-
-    def _reset(self, seed: int | None) -> Any:
-        obs, _ = self._sim.reset(seed=seed)
-        return obs
+        return env, self._camera_renderer(env, self.spec_.views[self.camera], model=env.model, data=env.data)
 
     def _step(self, action: np.ndarray) -> tuple[Any, float, bool]:
         obs, reward, _, _, info = self._sim.step(action.astype(np.float64))
