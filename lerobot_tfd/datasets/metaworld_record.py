@@ -47,7 +47,8 @@ class RecordConfig:
         n_episodes: successful episodes to keep (Minari: the first n episodes).
         minari_dataset: the local Minari dataset id for the kitchen and adroit suites.
         max_attempts: rollouts to try before giving up (default 3 x n_episodes).
-        cameras: MetaWorld camera names (corner, corner2, corner3, topview, behindGripper, gripperPOV).
+        cameras: MetaWorld camera names (corner, corner2, corner3, topview, behindGripper, gripperPOV) or the
+            paper's views (left = corner2, right = corner3, top = topview); kitchen / adroit: the suite's views.
         image_size: square image side (LeRobot's env: 480).
         render: `lerobot` (the env's look, shadows included) or `fast` (no shadows, ~6x cheaper on a CPU).
         seed: reset seed of the first rollout; rollout i uses seed + i.
@@ -81,7 +82,11 @@ class RecordConfig:
         if self.suite not in ("metaworld", "kitchen", "adroit"):
             raise ValueError(f"`suite` must be metaworld, kitchen or adroit; got {self.suite!r}")
         if self.suite == "metaworld":
+            from lerobot_tfd.envs.suites import metaworld_camera
+
             self.task = mw.check_task(self.task)
+            for cam in self.cameras:
+                metaworld_camera(cam)
             if self.minari_dataset:
                 raise ValueError(
                     "`minari_dataset` is for the kitchen and adroit suites; MetaWorld demos come from experts"
@@ -177,7 +182,15 @@ def record_metaworld(cfg: RecordConfig) -> Path:
     description = mw.task_description(cfg.task)
     max_attempts = cfg.max_attempts or 3 * cfg.n_episodes
     env = mw.make_metaworld_env(cfg.task)
-    renderer = mw.CameraRenderer(env, cfg.cameras, cfg.image_size, cfg.image_size, quality=cfg.render)
+    from lerobot_tfd.envs.suites import metaworld_camera
+
+    renderer = mw.CameraRenderer(
+        env,
+        {cam: metaworld_camera(cam) for cam in cfg.cameras},
+        cfg.image_size,
+        cfg.image_size,
+        quality=cfg.render,
+    )
     policy = mw.expert_policy(cfg.task)
     kept, failed = [], []
     with atomic_dataset_dir(root, overwrite=cfg.overwrite) as tmp:

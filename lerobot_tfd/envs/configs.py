@@ -13,13 +13,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import partial
+from typing import ClassVar
 
 import gymnasium as gym
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
+from lerobot.processor import PolicyProcessorPipeline
 from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
 
 from lerobot_tfd.envs import suites
+from lerobot_tfd.envs.views import EnvViewInfoStep
 
 
 def _features(image_size: int, proprio: int, action: int) -> tuple[dict, dict]:
@@ -38,6 +41,7 @@ class SuiteEnvConfig(EnvConfig):
     camera: str = "left"
     image_size: int = 224
     render_quality: str = "fast"
+    suite: ClassVar[str] = ""
 
     def _make(self, task: str) -> gym.Env:
         raise NotImplementedError
@@ -64,6 +68,12 @@ class SuiteEnvConfig(EnvConfig):
             out[task] = {0: env_cls([partial(self._make, task) for _ in range(n_envs)], **kwargs)}
         return out
 
+    def get_env_processors(self) -> tuple[PolicyProcessorPipeline, PolicyProcessorPipeline]:
+        """Tags every observation with this env's view (`info["tfd_view"]`), so that a `tfd_bc` policy trained
+        on another view warns (`lerobot_tfd.envs.views`); observations and actions pass unchanged."""
+        tag = EnvViewInfoStep(suite=self.suite, camera=self.camera, image_key=OBS_IMAGE)
+        return PolicyProcessorPipeline(steps=[tag]), PolicyProcessorPipeline(steps=[])
+
 
 @EnvConfig.register_subclass("tfd_metaworld")
 @dataclass
@@ -72,6 +82,7 @@ class TFDMetaworldEnvConfig(SuiteEnvConfig):
     at the final step (`success=any` gives LeRobot's first-success rule). `episode_length` shortens episodes
     (unlike LeRobot's own `metaworld` env, which ignores it); null keeps the protocol's 500."""
 
+    suite: ClassVar[str] = "metaworld"
     task: str = "drawer-open-v3"
     fps: int = 80
     success: str = "final"
@@ -97,6 +108,7 @@ class FrankaKitchenEnvConfig(SuiteEnvConfig):
     """Franka Kitchen (gymnasium-robotics) with R3M's tasks: sdoor_open, ldoor_open, light_on, micro_open,
     knob1_on; `camera` left | right; 50 steps; 9-d proprio."""
 
+    suite: ClassVar[str] = "kitchen"
     task: str = "sdoor_open"
     fps: int = 12
     features: dict[str, PolicyFeature] = field(default_factory=dict)
@@ -116,6 +128,7 @@ class FrankaKitchenEnvConfig(SuiteEnvConfig):
 class AdroitEnvConfig(SuiteEnvConfig):
     """Adroit (gymnasium-robotics) pen or relocate; `camera` view_1 | top | view_4 (R3M's) or vil_camera | fixed."""
 
+    suite: ClassVar[str] = "adroit"
     task: str = "pen"
     camera: str = "view_1"
     fps: int = 25

@@ -128,6 +128,10 @@ def test_bad_inputs_are_named(tmp_path):
         RecordConfig(suite="libero")
     with pytest.raises(ValueError, match=r"the kitchen suite records from a Minari dataset"):
         RecordConfig(suite="kitchen", task="sdoor_open")
+    with pytest.raises(
+        ValueError, match=r"Unknown MetaWorld view 'left_cap2'.* Valid: left, right, top, corner"
+    ):
+        RecordConfig(cameras=["left_cap2"])
     env = mw.make_metaworld_env("drawer-open-v3")
     with pytest.raises(
         ValueError, match=r"Unknown MetaWorld camera 'left_cap2'; valid cameras: topview, corner"

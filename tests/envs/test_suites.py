@@ -158,6 +158,10 @@ def test_minari_demos_are_re_rendered(
     np.testing.assert_allclose(first["action"].numpy(), episodes[0].actions[0], rtol=1e-6, atol=1e-6)
     # replayed states: frames follow the recorded motion, so consecutive frames differ
     assert not torch.equal(ds[0][keys[0]], ds[5][keys[0]])
+    # the views are recorded for tfd_bc's view check (lerobot_tfd.envs.views)
+    from lerobot_tfd.envs.views import dataset_views
+
+    assert dataset_views(root) == (suite, dict(zip(keys, cameras, strict=True)))
 
 
 def test_minari_errors(minari_root, tmp_path, monkeypatch):
@@ -188,7 +192,9 @@ def test_minari_errors(minari_root, tmp_path, monkeypatch):
 
 
 # ------------------------------------------------------------------------------------------------- lerobot-eval
-def _untrained_policy(path: Path, size: int, proprio: int, action: int) -> Path:
+def _untrained_policy(
+    path: Path, size: int, proprio: int, action: int, train_suite: str | None, train_view: str | None
+) -> Path:
     from lerobot_tfd.policies.tfd_bc import TFDBCConfig, TFDBCPolicy, make_tfd_bc_pre_post_processors
 
     cfg = TFDBCConfig(
@@ -200,6 +206,8 @@ def _untrained_policy(path: Path, size: int, proprio: int, action: int) -> Path:
             "observation.state": PolicyFeature(FeatureType.STATE, (proprio,)),
         },
         output_features={"action": PolicyFeature(FeatureType.ACTION, (action,))},
+        train_suite=train_suite,
+        train_views={"observation.image": train_view} if train_view else None,
     )
     policy = TFDBCPolicy(cfg)
     stats = {
@@ -214,16 +222,16 @@ def _untrained_policy(path: Path, size: int, proprio: int, action: int) -> Path:
 
 
 @pytest.mark.parametrize(
-    "env_type, task, camera, proprio, steps",
+    "env_type, task, camera, proprio, trained_on, mismatch",
     [
-        ("franka_kitchen", "sdoor_open", "left", 9, 50),
-        ("adroit", "pen", "view_4", 24, 100),
-        ("tfd_metaworld", "drawer-open-v3", "top", 4, 500),
+        ("franka_kitchen", "sdoor_open", "left", 9, ("kitchen", "left"), False),
+        ("adroit", "pen", "view_4", 24, (None, None), False),  # training view unknown: nothing to compare
+        ("tfd_metaworld", "drawer-open-v3", "top", 4, ("metaworld", "corner2"), True),
     ],
 )
-def test_lerobot_eval_runs_each_env_type(tmp_path, env_type, task, camera, proprio, steps):
+def test_lerobot_eval_runs_each_env_type(tmp_path, env_type, task, camera, proprio, trained_on, mismatch):
     policy = _untrained_policy(
-        tmp_path / "policy", 48, proprio, proprio if env_type != "tfd_metaworld" else 4
+        tmp_path / "policy", 48, proprio, proprio if env_type != "tfd_metaworld" else 4, *trained_on
     )
     env = dict(os.environ, MUJOCO_GL="osmesa", PYOPENGL_PLATFORM="osmesa", HF_HUB_OFFLINE="1")
     out = subprocess.run(
@@ -250,3 +258,9 @@ def test_lerobot_eval_runs_each_env_type(tmp_path, env_type, task, camera, propr
     info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 1 and info["per_task"][0]["task_group"] == task
     assert 0.0 <= info["overall"]["pc_success"] <= 100.0
+    # a policy trained on another view warns loudly through lerobot-eval's log, once; the same view is quiet
+    warned = out.stderr.count("VIEW MISMATCH") + out.stdout.count("VIEW MISMATCH")
+    assert warned == (1 if mismatch else 0), out.stderr[-4000:]
+    if mismatch:
+        assert "trained on MetaWorld camera `corner2` for `observation.image`" in out.stderr + out.stdout
+        assert "evaluated on MetaWorld camera `top` (topview)" in out.stderr + out.stdout

@@ -14,6 +14,7 @@ from lerobot.optim import AdamConfig
 from lerobot.utils.constants import OBS_STATE
 
 ACTIVATIONS = ("tanh", "relu", "gelu")
+VIEW_MISMATCH = ("warn", "error", "ignore")
 
 
 @PreTrainedConfig.register_subclass("tfd_bc")
@@ -49,8 +50,13 @@ class TFDBCConfig(PreTrainedConfig):
             only when the encoder is frozen; turns itself off (with a warning) if a frame's pixels change
             between visits, as they do under image augmentation.
         optimizer_lr, optimizer_weight_decay: Adam, as R3M's protocol.
+        view_mismatch: what evaluating on another view than the training data's does: `warn` (loudly, once
+            per camera), `error` (raise) or `ignore`. The env plugins tag their view; see
+            `lerobot_tfd.envs.views`.
         resolved_encoder: filled in when the policy is first built -- the architecture `encoder` resolved
             to, so a saved policy is rebuilt without the network or the original checkpoint.
+        train_suite, train_views: filled in from the training dataset's `meta/tfd_record.json` (written by
+            `lerobot-tfd-record`): the suite and the camera of each image key. None for other datasets.
     """
 
     # Input / output structure.
@@ -86,8 +92,13 @@ class TFDBCConfig(PreTrainedConfig):
     optimizer_lr: float = 1e-3
     optimizer_weight_decay: float = 0.0
 
+    # Evaluation.
+    view_mismatch: str = "warn"
+
     # Filled in by the policy; not meant to be set by hand.
     resolved_encoder: dict | None = None
+    train_suite: str | None = None
+    train_views: dict[str, str] | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -105,6 +116,8 @@ class TFDBCConfig(PreTrainedConfig):
             raise ValueError(
                 f"`hidden_dims` must be a non-empty list of positive widths, got {self.hidden_dims=}"
             )
+        if self.view_mismatch not in VIEW_MISMATCH:
+            raise ValueError(f"`view_mismatch` must be one of {VIEW_MISMATCH}, got {self.view_mismatch=}")
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"`activation` must be one of {ACTIVATIONS}, got {self.activation=}")
         if (

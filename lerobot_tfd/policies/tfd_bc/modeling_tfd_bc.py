@@ -28,6 +28,7 @@ from torch import Tensor, nn
 from torchvision.transforms import v2
 
 from lerobot_tfd.encoders import TFDEncoder, load_encoder
+from lerobot_tfd.envs import views
 from lerobot_tfd.policies.tfd_bc.configuration_tfd_bc import TFDBCConfig
 
 logger = logging.getLogger(__name__)
@@ -163,10 +164,15 @@ class TFDBCPolicy(PreTrainedPolicy):
     name = "tfd_bc"
 
     def __init__(self, config: TFDBCConfig, **kwargs: Any) -> None:
-        """`kwargs` (`dataset_stats`, `dataset_meta` from LeRobot's factory) are accepted and not needed."""
+        """`kwargs` from LeRobot's factory: `dataset_meta` (the training data's metadata) gives the views the
+        policy is trained on (`train_suite`, `train_views`); `dataset_stats` is not needed."""
         super().__init__(config)
         config.validate_features()
         self.config = config
+        dataset_meta = kwargs.get("dataset_meta")
+        if getattr(dataset_meta, "root", None) is not None:
+            suite, cams = views.dataset_views(dataset_meta.root)
+            config.train_suite, config.train_views = suite, (cams or None)
         self.encoder = self._build_encoder(config)
         if config.freeze_encoder:
             self.encoder.requires_grad_(False)
@@ -185,6 +191,7 @@ class TFDBCPolicy(PreTrainedPolicy):
         self.action_dim = action_dim
         self.cache = EmbeddingCache()
         self._warned_sizes: set[str] = set()
+        self._checked_views: set[tuple] = set()
         self._batch_hits = self._batch_lookups = 0
         self.reset()
 
@@ -315,10 +322,28 @@ class TFDBCPolicy(PreTrainedPolicy):
     def select_action(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
         """(B, action_dim): the next action, from a queue refilled with `n_action_steps` of a predicted chunk."""
         self.eval()
+        self._check_view(batch.get("info"))
         if not self._action_queue:
             chunk = self.predict_action_chunk(batch)[:, : self.config.n_action_steps]  # (B, n, A)
             self._action_queue.extend(chunk.transpose(0, 1))
         return self._action_queue.popleft()
+
+    def _check_view(self, info: Any) -> None:
+        """Warn loudly (or raise) once per evaluated view that is not the one trained on (`envs.views`)."""
+        tag = info.get(views.INFO_KEY) if isinstance(info, dict) else None
+        if not tag or self.config.view_mismatch == "ignore":
+            return
+        seen = tuple(sorted((k, str(v)) for k, v in tag.items()))
+        if seen in self._checked_views:
+            return
+        self._checked_views.add(seen)
+        message = views.view_mismatch(self.config.train_suite, self.config.train_views, tag)
+        if message is None:
+            return
+        if self.config.view_mismatch == "error":
+            raise ValueError(message)
+        bar = "!" * 100
+        logger.warning("\n%s\n%s\n%s", bar, message, bar)
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         """MSE to the demonstrated actions, masked by `action_is_pad`; `reduction="none"` gives (B,) losses."""
