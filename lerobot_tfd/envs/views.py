@@ -88,8 +88,7 @@ def view_mismatch(
     return (
         f"VIEW MISMATCH: this tfd_bc policy was trained on {name(train_suite, trained)} for `{key}` but is "
         f"evaluated on {name(suite, camera)}. A behaviour-cloning policy does not transfer between views, so "
-        f"this success rate measures the view change, not the encoder. Evaluate with "
-        f"--env.camera={flag}, or set --policy.view_mismatch=error to stop here (ignore to silence)."
+        f"this success rate measures the view change, not the encoder. Evaluate with --env.camera={flag}."
     )
 
 

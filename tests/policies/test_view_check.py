@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import logging
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -12,6 +15,7 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot_tfd.envs import views
 from lerobot_tfd.envs.configs import AdroitEnvConfig, FrankaKitchenEnvConfig, TFDMetaworldEnvConfig
 from lerobot_tfd.policies.tfd_bc import TFDBCConfig, TFDBCPolicy, make_tfd_bc_pre_post_processors
+from tests.envs.test_suites import _untrained_policy
 
 SIZE = 32
 
@@ -137,3 +141,36 @@ def test_dataset_views_names_a_bad_record_file(tmp_path):
     record.write_text('{"recorder": "lerobot-tfd-record", "suite": "libero", "cameras": {"a": "b"}}')
     with pytest.raises(ValueError, match=r"tfd_record\.json: expected a `suite`.*got suite='libero'"):
         views.dataset_views(tmp_path)
+
+
+def test_lerobot_eval_stops_on_another_view_with_view_mismatch_error(tmp_path):
+    """The setting is a policy flag: `--policy.view_mismatch=error` on a saved policy turns the warning into
+    lerobot-eval failing with the message (a Kitchen policy trained on `left`, evaluated on `right`)."""
+    policy = _untrained_policy(tmp_path / "policy", 48, 9, 9, "kitchen", "left")
+    env = dict(os.environ, MUJOCO_GL="osmesa", PYOPENGL_PLATFORM="osmesa", HF_HUB_OFFLINE="1")
+    out = subprocess.run(
+        [
+            str(Path(sys.executable).parent / "lerobot-eval"),
+            f"--policy.path={policy}",
+            "--policy.device=cpu",
+            "--policy.view_mismatch=error",
+            "--env.type=franka_kitchen",
+            "--env.task=sdoor_open",
+            "--env.camera=right",
+            "--env.image_size=48",
+            "--eval.n_episodes=1",
+            "--eval.batch_size=1",
+            f"--output_dir={tmp_path / 'eval'}",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+    )
+    assert out.returncode != 0
+    assert (
+        "ValueError: VIEW MISMATCH: this tfd_bc policy was trained on Franka Kitchen camera `left`"
+        in out.stderr
+    ), out.stderr[-3000:]
+    assert "Evaluate with --env.camera=left" in out.stderr
+    assert not (tmp_path / "eval" / "eval_info.json").exists()

@@ -341,9 +341,10 @@ class TFDBCPolicy(PreTrainedPolicy):
         if message is None:
             return
         if self.config.view_mismatch == "error":
-            raise ValueError(message)
+            raise ValueError(f"{message} (--policy.view_mismatch=warn only warns)")
         bar = "!" * 100
-        logger.warning("\n%s\n%s\n%s", bar, message, bar)
+        tail = "Set --policy.view_mismatch=error to stop here, or ignore to silence this."
+        logger.warning("\n%s\n%s %s\n%s", bar, message, tail, bar)
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         """MSE to the demonstrated actions, masked by `action_is_pad`; `reduction="none"` gives (B,) losses."""
