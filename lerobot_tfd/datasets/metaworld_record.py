@@ -27,6 +27,7 @@ from tqdm import tqdm
 
 from lerobot_tfd.datasets.writing import atomic_dataset_dir, mark_in_progress
 from lerobot_tfd.envs import metaworld_sim as mw
+from lerobot_tfd.envs import suites
 
 logger = logging.getLogger(__name__)
 
@@ -82,18 +83,14 @@ class RecordConfig:
         if self.suite not in ("metaworld", "kitchen", "adroit"):
             raise ValueError(f"`suite` must be metaworld, kitchen or adroit; got {self.suite!r}")
         if self.suite == "metaworld":
-            from lerobot_tfd.envs.suites import metaworld_camera
-
             self.task = mw.check_task(self.task)
             for cam in self.cameras:
-                metaworld_camera(cam)
+                suites.metaworld_camera(cam)
             if self.minari_dataset:
                 raise ValueError(
                     "`minari_dataset` is for the kitchen and adroit suites; MetaWorld demos come from experts"
                 )
         else:
-            from lerobot_tfd.envs import suites
-
             valid = suites.KITCHEN_TASKS if self.suite == "kitchen" else suites.ADROIT_TASKS
             suites._check(self.task, list(valid), f"{self.suite} task")
             if not self.minari_dataset:
@@ -182,11 +179,9 @@ def record_metaworld(cfg: RecordConfig) -> Path:
     description = mw.task_description(cfg.task)
     max_attempts = cfg.max_attempts or 3 * cfg.n_episodes
     env = mw.make_metaworld_env(cfg.task)
-    from lerobot_tfd.envs.suites import metaworld_camera
-
     renderer = mw.CameraRenderer(
         env,
-        {cam: metaworld_camera(cam) for cam in cfg.cameras},
+        {cam: suites.metaworld_camera(cam) for cam in cfg.cameras},
         cfg.image_size,
         cfg.image_size,
         quality=cfg.render,

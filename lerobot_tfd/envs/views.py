@@ -33,9 +33,7 @@ SUITE_NAMES = {"metaworld": "MetaWorld", "kitchen": "Franka Kitchen", "adroit": 
 
 def canonical_view(suite: str, camera: str) -> str:
     """The camera a view name renders (MetaWorld: `left` -> `corner2`); other suites' names are already so."""
-    if suite == "metaworld" and camera in suites.METAWORLD_VIEWS:
-        return suites.METAWORLD_VIEWS[camera]
-    return camera
+    return suites.METAWORLD_VIEWS.get(camera, camera) if suite == "metaworld" else camera
 
 
 def dataset_views(root: str | Path) -> tuple[str | None, dict[str, str]]:

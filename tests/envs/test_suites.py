@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
-from lerobot.configs import FeatureType, PolicyFeature
 
 from lerobot_tfd.envs import suites
 from lerobot_tfd.envs.configs import AdroitEnvConfig, FrankaKitchenEnvConfig, TFDMetaworldEnvConfig
 from tests.minari_fixtures import write_minari
+from tests.policy_fixtures import save_untrained_policy
 
 BIN = Path(sys.executable).parent
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -192,35 +192,6 @@ def test_minari_errors(minari_root, tmp_path, monkeypatch):
 
 
 # ------------------------------------------------------------------------------------------------- lerobot-eval
-def _untrained_policy(
-    path: Path, size: int, proprio: int, action: int, train_suite: str | None, train_view: str | None
-) -> Path:
-    from lerobot_tfd.policies.tfd_bc import TFDBCConfig, TFDBCPolicy, make_tfd_bc_pre_post_processors
-
-    cfg = TFDBCConfig(
-        device="cpu",
-        push_to_hub=False,
-        encoder_image_size=size,
-        input_features={
-            "observation.image": PolicyFeature(FeatureType.VISUAL, (3, size, size)),
-            "observation.state": PolicyFeature(FeatureType.STATE, (proprio,)),
-        },
-        output_features={"action": PolicyFeature(FeatureType.ACTION, (action,))},
-        train_suite=train_suite,
-        train_views={"observation.image": train_view} if train_view else None,
-    )
-    policy = TFDBCPolicy(cfg)
-    stats = {
-        "observation.state": {"mean": torch.zeros(proprio), "std": torch.ones(proprio)},
-        "action": {"mean": torch.zeros(action), "std": torch.ones(action)},
-    }
-    pre, post = make_tfd_bc_pre_post_processors(cfg, stats)
-    policy.save_pretrained(path)
-    pre.save_pretrained(path)
-    post.save_pretrained(path)
-    return path
-
-
 @pytest.mark.parametrize(
     "env_type, task, camera, proprio, trained_on, mismatch",
     [
@@ -230,8 +201,14 @@ def _untrained_policy(
     ],
 )
 def test_lerobot_eval_runs_each_env_type(tmp_path, env_type, task, camera, proprio, trained_on, mismatch):
-    policy = _untrained_policy(
-        tmp_path / "policy", 48, proprio, proprio if env_type != "tfd_metaworld" else 4, *trained_on
+    suite, view = trained_on
+    policy = save_untrained_policy(
+        tmp_path / "policy",
+        48,
+        proprio,
+        proprio if env_type != "tfd_metaworld" else 4,
+        train_suite=suite,
+        train_views={"observation.image": view} if view else None,
     )
     env = dict(os.environ, MUJOCO_GL="osmesa", PYOPENGL_PLATFORM="osmesa", HF_HUB_OFFLINE="1")
     out = subprocess.run(

@@ -10,12 +10,11 @@ from pathlib import Path
 
 import pytest
 import torch
-from lerobot.configs import FeatureType, PolicyFeature
 
 from lerobot_tfd.envs import views
 from lerobot_tfd.envs.configs import AdroitEnvConfig, FrankaKitchenEnvConfig, TFDMetaworldEnvConfig
-from lerobot_tfd.policies.tfd_bc import TFDBCConfig, TFDBCPolicy, make_tfd_bc_pre_post_processors
-from tests.envs.test_suites import _untrained_policy
+from lerobot_tfd.policies.tfd_bc import TFDBCConfig, TFDBCPolicy
+from tests.policy_fixtures import save_untrained_policy, untrained_policy
 
 SIZE = 32
 
@@ -35,23 +34,8 @@ def top_demos(tmp_path_factory) -> Path:
 
 
 def _policy(proprio: int = 4, **overrides) -> tuple[TFDBCPolicy, object]:
-    cfg = TFDBCConfig(
-        device="cpu",
-        push_to_hub=False,
-        encoder_image_size=SIZE,
-        input_features={
-            "observation.image": PolicyFeature(FeatureType.VISUAL, (3, SIZE, SIZE)),
-            "observation.state": PolicyFeature(FeatureType.STATE, (proprio,)),
-        },
-        output_features={"action": PolicyFeature(FeatureType.ACTION, (proprio,))},
-        **overrides,
-    )
-    stats = {
-        "observation.state": {"mean": torch.zeros(proprio), "std": torch.ones(proprio)},
-        "action": {"mean": torch.zeros(proprio), "std": torch.ones(proprio)},
-    }
-    pre, _ = make_tfd_bc_pre_post_processors(cfg, stats)
-    return TFDBCPolicy(cfg), pre
+    policy, pre, _ = untrained_policy(SIZE, proprio, proprio, **overrides)
+    return policy, pre
 
 
 def _act(policy: TFDBCPolicy, pre, env_cfg, proprio: int = 4) -> torch.Tensor:
@@ -104,8 +88,9 @@ def test_view_mismatch_error_and_ignore():
     policy, pre = _policy(
         train_suite="metaworld", train_views={"observation.image": "top"}, view_mismatch="error"
     )
-    with pytest.raises(ValueError, match=r"VIEW MISMATCH.*trained on MetaWorld camera `top` \(topview\)"):
-        _act(policy, pre, TFDMetaworldEnvConfig(camera="right", image_size=SIZE))
+    for _ in range(2):  # every call, not only the first: the episode must not go on
+        with pytest.raises(ValueError, match=r"VIEW MISMATCH.*trained on MetaWorld camera `top` \(topview\)"):
+            _act(policy, pre, TFDMetaworldEnvConfig(camera="right", image_size=SIZE))
     policy, pre = _policy(
         train_suite="metaworld", train_views={"observation.image": "top"}, view_mismatch="ignore"
     )
@@ -146,7 +131,9 @@ def test_dataset_views_names_a_bad_record_file(tmp_path):
 def test_lerobot_eval_stops_on_another_view_with_view_mismatch_error(tmp_path):
     """The setting is a policy flag: `--policy.view_mismatch=error` on a saved policy turns the warning into
     lerobot-eval failing with the message (a Kitchen policy trained on `left`, evaluated on `right`)."""
-    policy = _untrained_policy(tmp_path / "policy", 48, 9, 9, "kitchen", "left")
+    policy = save_untrained_policy(
+        tmp_path / "policy", 48, 9, 9, train_suite="kitchen", train_views={"observation.image": "left"}
+    )
     env = dict(os.environ, MUJOCO_GL="osmesa", PYOPENGL_PLATFORM="osmesa", HF_HUB_OFFLINE="1")
     out = subprocess.run(
         [

@@ -329,19 +329,20 @@ class TFDBCPolicy(PreTrainedPolicy):
         return self._action_queue.popleft()
 
     def _check_view(self, info: Any) -> None:
-        """Warn loudly (or raise) once per evaluated view that is not the one trained on (`envs.views`)."""
+        """Warn loudly once per evaluated view that is not the one trained on, or raise on every call
+        (`view_mismatch=error`); see `lerobot_tfd.envs.views`."""
         tag = info.get(views.INFO_KEY) if isinstance(info, dict) else None
         if not tag or self.config.view_mismatch == "ignore":
             return
-        seen = tuple(sorted((k, str(v)) for k, v in tag.items()))
+        seen = tuple(sorted(tag.items()))
         if seen in self._checked_views:
             return
-        self._checked_views.add(seen)
         message = views.view_mismatch(self.config.train_suite, self.config.train_views, tag)
+        if message is not None and self.config.view_mismatch == "error":
+            raise ValueError(f"{message} (--policy.view_mismatch=warn only warns)")
+        self._checked_views.add(seen)
         if message is None:
             return
-        if self.config.view_mismatch == "error":
-            raise ValueError(f"{message} (--policy.view_mismatch=warn only warns)")
         bar = "!" * 100
         tail = "Set --policy.view_mismatch=error to stop here, or ignore to silence this."
         logger.warning("\n%s\n%s %s\n%s", bar, message, tail, bar)
