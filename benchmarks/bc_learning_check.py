@@ -19,6 +19,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from lerobot_tfd.compat import offline_train_flags
 from lerobot_tfd.datasets.metaworld_record import RecordConfig, record_metaworld
 from lerobot_tfd.policies.tfd_bc.offline_eval import offline_action_error
 
@@ -70,6 +71,7 @@ def run_learning_check(
         f"--log_freq={max(1, steps // 5)}",
         f"--seed={seed}",
         f"--output_dir={out}",
+        *offline_train_flags(),
     ]
     t0 = time.perf_counter()
     result = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, MUJOCO_GL="osmesa"))

@@ -25,15 +25,14 @@ import torch
 
 
 def render_speed(frames: int) -> dict:
-    from lerobot.envs.metaworld import MetaworldEnv
-
+    from lerobot_tfd.compat import metaworld_module
     from lerobot_tfd.data.sim_fho import SynthConfig
     from lerobot_tfd.envs import metaworld_sim as mw
 
     rng = np.random.default_rng(0)
     actions = rng.uniform(-1, 1, size=(frames, 4)).astype(np.float32)
     # LeRobot's env first: its gymnasium renderer must be done before another OpenGL context exists.
-    env = MetaworldEnv("drawer-open-v3", obs_type="pixels_agent_pos")
+    env = metaworld_module().MetaworldEnv("drawer-open-v3", obs_type="pixels_agent_pos")
     env.reset(seed=0)
     t = time.perf_counter()
     for a in actions:

@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/fusion_step.py [--steps 4] [--backbones r3m-resnet18 mvp-vits16] [--sizes 224 112]
 
 For each backbone and image size, on the same clips (batch 4, 8 frames): one training step (forward, backward,
-AdamW step) of `TFDModel` + `TFDCriterion` (all three tasks, default decoder: 6 layers, d_model 256) against
+AdamW step) of `TFDModel` + `TFDCriterion` (all three tasks, default decoder: 4 layers, d_model 256) against
 the same encoder with a single linear head (OSCC logits from the mean frame feature). Steps of the two
 alternate; the ratio is of medians. Target: <= 1.15. Peak memory of each variant is measured in a fresh
 subprocess: the most memory two training steps take above what the model, optimizer and batch hold before
@@ -149,7 +149,9 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--steps", type=int, default=4)
-    parser.add_argument("--backbones", nargs="+", default=["r3m-resnet18", "mvp-vits16"])
+    parser.add_argument(
+        "--backbones", nargs="+", default=["r3m-resnet18", "imagenet-efficientnet-lite0", "mvp-vits16"]
+    )
     parser.add_argument("--sizes", nargs="+", type=int, default=[224, 112])
     parser.add_argument("--no-memory", action="store_true")
     parser.add_argument("--json", default=None, help="also write the rows to this file")
@@ -160,7 +162,7 @@ def main() -> None:
         f"step = forward + backward + AdamW (fused, as lerobot-tfd-train)"
     )
     print(
-        f"{'backbone':<14}{'size':>5}{'encoder+linear s':>18}{'TFDModel s':>12}{'ratio':>8}{'step mem lin MiB':>18}"
+        f"{'backbone':<28}{'size':>5}{'encoder+linear s':>18}{'TFDModel s':>12}{'ratio':>8}{'step mem lin MiB':>18}"
         f"{'step mem TFD MiB':>18}  target"
     )
     rows = []
@@ -201,7 +203,7 @@ def main() -> None:
             rows.append(row)
             ok = "ok" if row["ratio"] <= TARGET else "MISSED"
             print(
-                f"{backbone:<14}{size:>5}{lin:>18.3f}{tfd:>12.3f}{row['ratio']:>8.3f}"
+                f"{backbone:<28}{size:>5}{lin:>18.3f}{tfd:>12.3f}{row['ratio']:>8.3f}"
                 f"{mem.get('linear', float('nan')):>18.0f}{mem.get('tfd', float('nan')):>18.0f}  <= {TARGET} {ok}"
             )
     worst = max(r["ratio"] for r in rows)

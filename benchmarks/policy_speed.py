@@ -12,6 +12,12 @@
    pre-loaded so the ratio is of the training step; the cache is warmed by one pass over the dataset first.
    The DataLoader's time per batch (image decoding in LeRobotDataset) is printed as context: it is paid
    with or without the cache.
+3. End to end (`--end_to_end`): `lerobot-train --policy.type=tfd_bc` steps/s at batch 32, 224 px, on a
+   recorded MetaWorld dataset with the frozen, pretrained `imagenet-efficientnet-lite0` -- on the images with
+   the embedding cache, against on the copy `lerobot-tfd-embed` made (same seed, so the same batches), with
+   `--num_workers` at LeRobot's default (4) and at 0. Each figure is the difference of two real runs
+   (`steps_long` and `steps_short` steps, both past the first epoch, so the cache is warm and start-up
+   cancels out). Target: >= 10x. The embedding pass itself is printed in frames/s.
 """
 
 from __future__ import annotations
@@ -153,6 +159,75 @@ def training_speed(steps: int, root: Path | None) -> dict:
     return result
 
 
+def _lerobot_train_seconds(repo_id: str, root: Path, out: Path, steps: int, workers: int) -> float:
+    import os
+    import subprocess
+    import sys
+
+    from lerobot_tfd.compat import offline_train_flags
+
+    cmd = [
+        str(Path(sys.executable).parent / "lerobot-train"),
+        "--policy.type=tfd_bc",
+        "--policy.encoder=imagenet-efficientnet-lite0",
+        f"--policy.encoder_image_size={SIZE}",
+        "--policy.device=cpu",
+        "--policy.push_to_hub=false",
+        f"--dataset.repo_id={repo_id}",
+        f"--dataset.root={root}",
+        f"--steps={steps}",
+        "--batch_size=32",
+        f"--num_workers={workers}",
+        f"--save_freq={steps}",
+        f"--log_freq={steps}",
+        "--seed=0",
+        f"--output_dir={out}",
+        *offline_train_flags(),
+    ]
+    env = dict(os.environ, MUJOCO_GL="osmesa", HF_HUB_OFFLINE="1")
+    t = time.perf_counter()
+    done = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    if done.returncode != 0:
+        raise RuntimeError(f"lerobot-train failed:\n{done.stderr[-3000:]}")
+    return time.perf_counter() - t
+
+
+def end_to_end(episodes: int, short: int, long_images: int, long_embedded: int) -> dict:
+    import json
+
+    from lerobot_tfd.datasets.embed import EmbedConfig, embed_dataset
+    from lerobot_tfd.datasets.metaworld_record import RecordConfig, record_metaworld
+
+    work = Path(tempfile.mkdtemp(prefix="tfd_e2e_"))
+    images = record_metaworld(
+        RecordConfig(
+            repo_id="local/e2e", root=str(work / "demos"), n_episodes=episodes, image_size=SIZE, render="fast"
+        )  # fmt: skip
+    )
+    t = time.perf_counter()
+    embedded = embed_dataset(
+        EmbedConfig(
+            repo_id="local/e2e",
+            root=str(images),
+            encoder="imagenet-efficientnet-lite0",
+            out_root=str(work / "emb"),
+            out_repo_id="local/e2e_emb",
+            num_workers=0,
+        )  # fmt: skip
+    )
+    embed_s = time.perf_counter() - t
+    record = json.loads((embedded / "meta" / "tfd_embeddings.json").read_text())
+    result = {"frames": record["source"]["frames"], "embed_frames_per_s": record["frames_per_s"],
+              "embed_s": embed_s}  # fmt: skip
+    for workers in (4, 0):
+        for name, repo_id, root, long in (("images", "local/e2e", images, long_images),
+                                          ("embedded", "local/e2e_emb", embedded, long_embedded)):  # fmt: skip
+            runs = {n: _lerobot_train_seconds(repo_id, root, work / f"{name}{workers}_{n}", n, workers)
+                    for n in (short, long)}  # fmt: skip
+            result[(name, workers)] = (long - short) / (runs[long] - runs[short])
+    return result
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -162,11 +237,19 @@ def main() -> None:
     parser.add_argument(
         "--root", type=Path, default=None, help="a recorded 224x224 dataset (default: record 2 demos)"
     )
+    parser.add_argument("--end_to_end", action=argparse.BooleanOptionalAction, default=True)
+    parser.add_argument("--episodes", type=int, default=8, help="end to end: demos recorded at 224 px")
+    parser.add_argument("--steps_short", type=int, default=40, help="end to end: past the first epoch")
+    parser.add_argument("--steps_long_images", type=int, default=100)
+    parser.add_argument("--steps_long_embedded", type=int, default=640)
+    parser.add_argument("--only_end_to_end", action="store_true")
     args = parser.parse_args()
     random.seed(0)
     torch.manual_seed(0)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, CPU")
 
+    if args.only_end_to_end:
+        return print_end_to_end(args)
     lat = select_action_latency(args.repeats)
     r_enc, r_act = lat["tfd"] / lat["bare"], lat["tfd"] / lat["act"]
     print("select_action, batch 1, one 224x224 camera + 4-d state (median ms):")
@@ -188,6 +271,25 @@ def main() -> None:
     print(
         f"  context: DataLoader (num_workers=0) {tr['data_ms']:.1f} ms/batch, paid with or without the cache"
     )
+    if args.end_to_end:
+        print_end_to_end(args)
+
+
+def print_end_to_end(args: argparse.Namespace) -> None:
+    e2e = end_to_end(args.episodes, args.steps_short, args.steps_long_images, args.steps_long_embedded)
+    print(
+        f"lerobot-train end to end, batch 32, {SIZE} px, {e2e['frames']} frames, frozen imagenet-efficientnet-lite0 "
+        "(steps/s, the difference of two runs past the first epoch):"
+    )
+    print(f"  embedding pass (lerobot-tfd-embed): {e2e['embed_frames_per_s']:.1f} frames/s ({e2e['embed_s']:.0f} s "
+          "with the dataset write)")  # fmt: skip
+    for workers in (4, 0):
+        img, emb = e2e[("images", workers)], e2e[("embedded", workers)]
+        ratio = emb / img
+        print(
+            f"  --num_workers={workers}: images + cache {img:.2f} steps/s | embedded copy {emb:.1f} steps/s | "
+            f"speed-up {ratio:.1f}x (target >= 10x: {'met' if ratio >= 10 else 'MISSED'})"
+        )
 
 
 if __name__ == "__main__":

@@ -6,7 +6,8 @@ distribution is `lerobot_policy_tfd`, so this module is what LeRobot imports; it
 policy (and the package's env plugins) by importing them. The code lives in `lerobot_tfd`.
 """
 
-import lerobot_tfd.envs  # noqa: F401  (registers env types)
+import lerobot_tfd.compat  # noqa: F401  (refuses an unsupported LeRobot version first, naming it)
+import lerobot_tfd.envs  # noqa: F401  (registers env types and their Gymnasium ids)
 import lerobot_tfd.policies  # noqa: F401  (registers policy type `tfd_bc`)
 from lerobot_tfd import __version__
 

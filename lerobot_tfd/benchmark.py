@@ -11,20 +11,29 @@ package's env plugins, on held-out seeds.
 
 Reported (`results.md`, `results.json`, `curves_<suite>.png`): per task and suite average, both
 * **max over evaluations** -- R3M's and the paper's number (it picks the best evaluation, which flatters), and
-* **mean of the last 3 evaluations, +- 95 % CI over seeds** (Student's t; what reviewers asked for).
+* **mean of the last 3 evaluations, +- 95 % CI over seeds** (Student's t; what reviewers asked for), and
+* **the paired difference against the first encoder** at the final evaluation: every policy is evaluated on
+  the same start states (env seeds `eval_seed`, `eval_seed + 1`, ...), so episodes pair up; a paired bootstrap
+  over episodes (one training seed) or a hierarchical bootstrap over seeds then episodes (several) gives its
+  95 % interval, the exact McNemar test its p-value, and the measured variances the seeds x episodes that would
+  resolve a 3-point difference. Per-episode outcomes are in `results.json`.
 Defaults are the full protocol (20k steps, eval every 1000 on 50 episodes, 25 / 50 / 100 demos for MetaWorld /
-Kitchen / Adroit); the budget flags shrink it for small machines. Resumable: each run checkpoints after every
-evaluation and a restarted benchmark (`--resume=true`) skips finished runs and continues unfinished ones.
+Kitchen / Adroit); the budget flags shrink it for small machines (`--eval.final_n_episodes` makes the last
+evaluation the large one). Resumable, exactly: each run checkpoints before every evaluation and saves the
+evaluation's episodes as they finish, and a restarted benchmark (`--resume=true`) skips finished runs, completes
+a cut-short evaluation with the episodes it lacks and continues training with the batches it would have drawn.
 """
 
 # No `from __future__ import annotations`: LeRobot's `parser.wrap` reads the config class off the annotation.
 
 import dataclasses
+import functools
+import hashlib
 import json
 import logging
 import math
-import shutil
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -59,10 +68,25 @@ SUITE_DEFAULTS = {
 
 @dataclass
 class EvalBudget:
-    """Args: n_episodes per evaluation (R3M: 50); batch_size parallel envs."""
+    """Args: n_episodes per evaluation (R3M: 50); final_n_episodes at the last one (default: n_episodes) -- the
+    paired comparison reads it, so make it the larger; batch_size parallel envs (one batched encoder call per
+    step); async_envs: step the envs in worker processes."""
 
     n_episodes: int = 50
+    final_n_episodes: int | None = None
     batch_size: int = 1
+    async_envs: bool = False
+
+    def __post_init__(self) -> None:
+        if self.n_episodes < 1 or (self.final_n_episodes is not None and self.final_n_episodes < 1):
+            raise ValueError(
+                f"episodes per evaluation must be >= 1, got {self.n_episodes=}, {self.final_n_episodes=}"
+            )
+        if self.batch_size < 1:
+            raise ValueError(f"`eval.batch_size` must be >= 1, got {self.batch_size}")
+
+    def episodes_at(self, step: int, last: int) -> int:
+        return (self.final_n_episodes or self.n_episodes) if step == last else self.n_episodes
 
 
 @dataclass
@@ -86,6 +110,15 @@ class BenchmarkConfig:
         eval_seed: first environment seed of the evaluations (demos use seeds from 0).
         resume: continue the benchmark in `output_dir`.
         device: `cpu`, `cuda`, or null for auto.
+        embed: precompute each encoder's embeddings of the demonstrations once (`lerobot-tfd-embed`, kept in
+            `data_dir`) and train every seed from them -- BC over a frozen encoder at the speed of its MLP; false
+            trains from the images (tfd_bc's embedding cache then fills on the first epoch of every run). A
+            random-init backbone (another network for every seed) always trains from the images.
+        episode_length: metaworld only -- shorter evaluation episodes than the protocol's 500 steps (quick looks
+            and tests; null keeps the protocol).
+        table_only: train and evaluate nothing: write the table (`results_so_far.md` / `.json`) from the runs of
+            `output_dir` finished so far -- a long benchmark read while it runs. Paired differences use only
+            (task, view, training seed) groups that every encoder has finished.
     """
 
     encoders: list[str] = field(default_factory=lambda: ["r3m-resnet18"])
@@ -109,6 +142,9 @@ class BenchmarkConfig:
     resume: bool = False
     device: str | None = None
     num_workers: int = 2
+    embed: bool = True
+    episode_length: int | None = None
+    table_only: bool = False
 
     def __post_init__(self) -> None:
         if self.suite not in SUITE_DEFAULTS:
@@ -125,6 +161,8 @@ class BenchmarkConfig:
             self.labels = [Path(e).name if Path(e).exists() else e for e in self.encoders]
         if len(set(self.labels)) != len(self.labels):
             raise ValueError(f"encoder labels must be distinct, got {self.labels}; pass --labels")
+        if self.episode_length is not None and self.suite != "metaworld":
+            raise ValueError(f"`episode_length` is for the metaworld suite only, not {self.suite!r}")
         if self.eval_every < 1 or self.steps < self.eval_every:
             raise ValueError(f"need 1 <= eval_every <= steps, got {self.eval_every=}, {self.steps=}")
         self._check_names()
@@ -133,24 +171,13 @@ class BenchmarkConfig:
         from lerobot_tfd.envs import suites
 
         for task in self.tasks:
-            if self.suite == "metaworld":
-                suites.mw.check_task(task)
-            else:
-                valid = suites.KITCHEN_TASKS if self.suite == "kitchen" else suites.ADROIT_TASKS
-                suites._check(task, list(valid), f"{self.suite} task")
-                if task not in self.minari_datasets:
-                    raise ValueError(
-                        f"no demonstrations for {self.suite} task {task!r}: pass "
-                        f'--minari_datasets=\'{{"{task}": "<local Minari dataset id>"}}\''
-                    )
-        for view in self.views:
-            if self.suite == "metaworld":
-                suites.metaworld_camera(view)
-            elif self.suite == "kitchen":
-                suites._check(view, list(suites.KITCHEN_VIEWS), "Franka Kitchen view")
-            else:
-                for task in self.tasks:
-                    suites._check(view, list(suites.ADROIT_TASKS[task].views), f"Adroit {task} view")
+            for view in self.views:
+                suites.check(self.suite, task, view)
+            if self.suite != "metaworld" and task not in self.minari_datasets:
+                raise ValueError(
+                    f"no demonstrations for {self.suite} task {task!r}: pass "
+                    f'--minari_datasets=\'{{"{task}": "<local Minari dataset id>"}}\''
+                )
 
 
 # ---------------------------------------------------------------------------------------------- demos
@@ -161,6 +188,14 @@ def demo_dataset(cfg: BenchmarkConfig, task: str, view: str) -> tuple[str, Path]
     from lerobot_tfd.datasets.writing import check_complete
 
     name = f"{cfg.suite}_{task}_{view}_{cfg.image_size}px_{cfg.demos}demos_{cfg.render}"
+    hold = 0
+    if cfg.suite == "metaworld":
+        # R3M's demonstrations are whole 500-step episodes: the expert goes on (holding the goal) after success,
+        # which the final-step success of the evaluation needs; a shortened evaluation holds that long
+        from lerobot_tfd.envs import metaworld_sim as mw
+
+        hold = cfg.episode_length or mw.MAX_EPISODE_STEPS
+        name += f"_hold{hold}"
     root = Path(cfg.data_dir).expanduser() / name
     repo_id = f"local/{name}"
     if root.exists():
@@ -178,7 +213,7 @@ def demo_dataset(cfg: BenchmarkConfig, task: str, view: str) -> tuple[str, Path]
                 cameras=[metaworld_camera(view)],
                 image_size=cfg.image_size,
                 render=cfg.render,
-                steps_after_success=20,
+                steps_after_success=hold,
             )
         )
     else:
@@ -198,17 +233,65 @@ def demo_dataset(cfg: BenchmarkConfig, task: str, view: str) -> tuple[str, Path]
     return repo_id, root
 
 
+def embedded_dataset(cfg: BenchmarkConfig, encoder: str, repo_id: str, root: Path) -> tuple[str, Path]:
+    """(repo_id, root) of the demonstrations with `encoder`'s embeddings (`lerobot-tfd-embed`), written once per
+    (encoder identity, dataset) into `data_dir` and shared by every seed and benchmark."""
+    from lerobot_tfd.datasets.embed import EmbedConfig, embed_dataset
+    from lerobot_tfd.datasets.writing import check_complete
+
+    size = cfg.image_size if encoder in _backbones() else None
+    name = f"{root.name}_emb_{_identity_digest(encoder, size)}"
+    out = Path(cfg.data_dir).expanduser() / name
+    if out.exists():
+        return f"local/{name}", check_complete(out)
+    embed_dataset(
+        EmbedConfig(
+            repo_id=repo_id,
+            root=str(root),
+            encoder=encoder,
+            encoder_image_size=size,
+            out_root=str(out),
+            out_repo_id=f"local/{name}",
+            num_workers=cfg.num_workers,
+            device=cfg.device,
+        )  # fmt: skip
+    )
+    return f"local/{name}", out
+
+
+def _fixed_weights(encoder: str) -> bool:
+    """Whether `encoder` names fixed weights (a saved encoder, a Hub id, a pretrained backbone): a random-init
+    backbone is another network for every seed, so it trains from the images instead of shared embeddings."""
+    from lerobot_tfd.encoders import get_backbone_spec, get_family
+
+    if encoder not in _backbones():
+        return True
+    spec = get_backbone_spec(encoder)
+    return get_family(spec.family).default_weights(spec) is not None
+
+
+@functools.cache
+def _identity_digest(encoder: str, size: int | None) -> str:
+    """12 hex digits naming an encoder's identity (backbone, size, preprocessing, weights)."""
+    from lerobot_tfd.encoders import load_encoder
+
+    identity = load_encoder(encoder, image_size=size).identity()
+    return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:12]
+
+
 def make_eval_envs(cfg: BenchmarkConfig, task: str, view: str) -> tuple[Any, Any]:
     from lerobot.envs.factory import make_env, make_env_config
 
+    extra = {"episode_length": cfg.episode_length} if cfg.episode_length is not None else {}
     env_cfg = make_env_config(
         SUITE_DEFAULTS[cfg.suite]["env_type"],
         task=task,
         camera=view,
         image_size=cfg.image_size,
         render_quality=cfg.render,
+        **extra,
     )
-    return env_cfg, make_env(env_cfg, n_envs=cfg.eval.batch_size, use_async_envs=False)
+    return env_cfg, make_env(env_cfg, n_envs=cfg.eval.batch_size, use_async_envs=cfg.eval.async_envs)
 
 
 # ---------------------------------------------------------------------------------------------- one run
@@ -225,6 +308,39 @@ def train_tracker(batch_size: int, dataset: Any) -> Any:
     return MetricsTracker(batch_size, dataset.num_frames, dataset.num_episodes, meters)
 
 
+@dataclass
+class Trainee:
+    """What one run trains: the policy, its optimizer, LeRobot's processors and its progress (`state`)."""
+
+    policy: Any
+    optimizer: Any
+    pre: Any
+    post: Any
+    env_pre: Any
+    env_post: Any
+    state: dict
+
+
+class InMemoryFrames:
+    """Every frame of an image-free dataset (an embedded copy) held as tensors, read once through the dataset's
+    own `__getitem__`: a batch is an index into them -- the same items, collated as the DataLoader collates them,
+    without LeRobotDataset's per-row cost (~0.5 ms a frame here, which would bound BC over embeddings)."""
+
+    def __init__(self, dataset: Any) -> None:
+        items = [dataset[i] for i in range(len(dataset))]
+        self.tensors = {
+            k: torch.stack([it[k] for it in items]) for k, v in items[0].items() if torch.is_tensor(v)
+        }
+        self.lists = {k: [it[k] for it in items] for k, v in items[0].items() if not torch.is_tensor(v)}
+        self.n = len(items)
+
+    def batch(self, indices: list[int]) -> dict:
+        idx = torch.as_tensor(indices)
+        return {k: v[idx] for k, v in self.tensors.items()} | {
+            k: [v[i] for i in indices] for k, v in self.lists.items()
+        }
+
+
 def run_one(
     cfg: BenchmarkConfig,
     encoder: str,
@@ -237,30 +353,44 @@ def run_one(
     run_dir: Path,
 ) -> dict:
     """Train and evaluate one (encoder, task, view, seed); resumes from `run_dir` if it holds a checkpoint."""
-    from accelerate import Accelerator
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.envs.factory import make_env_pre_post_processors
-    from lerobot.policies.factory import make_policy
-    from lerobot.scripts.lerobot_eval import eval_policy_all
-    from lerobot.scripts.lerobot_train import update_policy
-
-    from lerobot_tfd.policies.tfd_bc import TFDBCConfig, TFDBCPolicy, make_tfd_bc_pre_post_processors
 
     state_file = run_dir / "state.json"
-    ckpt = run_dir / "checkpoint"
     if state_file.exists() and json.loads(state_file.read_text()).get("done"):
         return json.loads(state_file.read_text())
-    # The checkpoint directory holds weights, optimizer, RNG and the evaluations so far, replaced in one rename.
-    state = (
-        json.loads((ckpt / "state.json").read_text())
-        if (ckpt / "state.json").exists()
-        else {"step": 0, "evals": []}
-    )
     repo_id, root = demo_dataset(cfg, task, view)
+    if cfg.embed and _fixed_weights(encoder):
+        repo_id, root = embedded_dataset(cfg, encoder, repo_id, root)
     device = cfg.device or ("cuda" if torch.cuda.is_available() else "cpu")
     torch.manual_seed(seed)
     np.random.seed(seed)
     dataset = LeRobotDataset(repo_id, root=root, delta_timestamps={"action": [0.0]})
+    run = build_or_resume(cfg, encoder, dataset, env_cfg, device, run_dir / "checkpoint")
+    if run.state["step"]:
+        logger.info("resuming %s %s %s seed %d at step %d", label, task, view, seed, run.state["step"])
+    frames = None if dataset.meta.camera_keys else InMemoryFrames(dataset)
+    t0 = time.perf_counter()
+    train_and_evaluate(cfg, run, dataset, frames, envs, seed, run_dir, f"{label} | {task} {view} seed {seed}")
+    state = run.state
+    state["done"] = True
+    state["train_s"] = state.get("train_s", 0.0) + time.perf_counter() - t0
+    state["policy_config"] = json.loads((run_dir / "checkpoint" / "config.json").read_text())
+    state_file.write_text(json.dumps(state, indent=2))
+    return state
+
+
+def build_or_resume(
+    cfg: BenchmarkConfig, encoder: str, dataset: Any, env_cfg: Any, device: str, ckpt: Path
+) -> Trainee:
+    """A fresh `tfd_bc` policy and optimizer, or those of the checkpoint `ckpt` (weights, optimizer, RNG and
+    the evaluations so far) when it holds one."""
+    from lerobot.envs.factory import make_env_pre_post_processors
+    from lerobot.policies.factory import make_policy
+
+    from lerobot_tfd.policies.tfd_bc import TFDBCConfig, TFDBCPolicy, make_tfd_bc_pre_post_processors
+
+    state_path = ckpt / "state.json"
+    state = json.loads(state_path.read_text()) if state_path.exists() else {"step": 0, "evals": []}
     if (ckpt / "model.safetensors").exists():
         policy = TFDBCPolicy.from_pretrained(str(ckpt), config=None)
         policy.to(device)
@@ -276,68 +406,197 @@ def run_one(
     if (ckpt / "optimizer.pt").exists():
         optimizer.load_state_dict(torch.load(ckpt / "optimizer.pt", weights_only=True))
         torch.set_rng_state(load_file(str(ckpt / "rng_state.safetensors"))["torch"])
-        logger.info("resuming %s %s %s seed %d at step %d", label, task, view, seed, state["step"])
-    accelerator = Accelerator(cpu=device == "cpu")
-    tracker = train_tracker(cfg.batch_size, dataset)
-    step = state["step"]
-    gen = torch.Generator().manual_seed(seed * 1_000_003 + step)
-    loader = torch.utils.data.DataLoader(
-        dataset,
-        batch_size=cfg.batch_size,
-        shuffle=True,
-        drop_last=True,
-        num_workers=cfg.num_workers,
-        generator=gen,
-        persistent_workers=cfg.num_workers > 0,
-    )
-    batches = iter(loader)
-    t0 = time.perf_counter()
+    return Trainee(policy, optimizer, pre, post, env_pre, env_post, state)
+
+
+def train_and_evaluate(
+    cfg: BenchmarkConfig,
+    run: Trainee,
+    dataset: Any,
+    frames: "InMemoryFrames | None",
+    envs: Any,
+    seed: int,
+    run_dir: Path,
+    name: str,
+) -> None:
+    """LeRobot's `update_policy` from `run.state["step"]` to `cfg.steps`; every `eval_every` steps (and at the
+    last) a checkpoint in `run_dir`, then an evaluation, appended to `run.state["evals"]`.
+
+    Resumes exactly: the batches of each stretch between two evaluations come from a generator seeded by
+    (seed, step at its start), in an interrupted run as in one that was not; the evaluation runs on a fork
+    of the RNG; and an evaluation the interruption cut short is completed from its saved episodes."""
+    from accelerate import Accelerator
+    from lerobot.scripts.lerobot_train import update_policy
+
+    ckpt = run_dir / "checkpoint"
+    if run.state.get("pending_eval"):
+        finish_evaluation(cfg, run, envs, run_dir, name)
+    accelerator = Accelerator(cpu=str(run.policy.config.device) == "cpu")
+    step = run.state["step"]
     while step < cfg.steps:
-        try:
-            batch = next(batches)
-        except StopIteration:
-            batches = iter(loader)
-            batch = next(batches)
-        batch = pre(batch)
-        tracker, _ = update_policy(tracker, policy, batch, optimizer, 10.0, accelerator=accelerator)
-        step += 1
-        if step % cfg.eval_every == 0 or step == cfg.steps:
-            policy.eval()
-            with torch.no_grad():
-                info = eval_policy_all(
-                    envs, policy, env_pre, env_post, pre, post, cfg.eval.n_episodes, start_seed=cfg.eval_seed
-                )
-            success = float(info["overall"]["pc_success"])
-            state["evals"].append(
-                {
-                    "step": step,
-                    "success": success,
-                    "train_loss": float(tracker.loss.avg),
-                    "eval_s": float(info["overall"].get("eval_s", 0.0)),
-                }
+        tracker = train_tracker(cfg.batch_size, dataset)
+        batches = _batches(cfg, dataset, frames, torch.Generator().manual_seed(seed * 1_000_003 + step))
+        stop = min(cfg.steps, (step // cfg.eval_every + 1) * cfg.eval_every)
+        while step < stop:
+            batch = run.pre(next(batches))
+            tracker, _ = update_policy(
+                tracker, run.policy, batch, run.optimizer, 10.0, accelerator=accelerator
             )
-            state["step"] = step
-            logger.info(
-                "%s | %s %s seed %d | step %d: success %.1f %%", label, task, view, seed, step, success
+            step += 1
+        run.state["step"] = step
+        run.state["pending_eval"] = {"step": step, "train_loss": float(tracker.loss.avg)}
+        save_checkpoint(run, ckpt)
+        finish_evaluation(cfg, run, envs, run_dir, name)
+
+
+def _batches(
+    cfg: BenchmarkConfig, dataset: Any, frames: "InMemoryFrames | None", generator: torch.Generator
+) -> Iterator[dict]:
+    """Shuffled training batches without end (the order starts over when an epoch is used up): from the
+    DataLoader, or -- for an image-free dataset -- from its frames in memory, in the order the DataLoader's
+    sampler draws with the same generator."""
+    if frames is not None:
+        sampler = torch.utils.data.BatchSampler(
+            torch.utils.data.RandomSampler(range(frames.n), generator=generator),
+            cfg.batch_size,
+            drop_last=True,
+        )
+
+        def epoch() -> Iterator[dict]:
+            # a DataLoader iterator draws its workers' base seed from the generator before the sampler's
+            # permutation; drawn here too, so both paths see the same order epoch after epoch
+            torch.empty((), dtype=torch.int64).random_(generator=generator)
+            return (frames.batch(indices) for indices in sampler)
+
+        source: Any = epoch()
+        restart = epoch
+    else:
+        loader = torch.utils.data.DataLoader(
+            dataset,
+            batch_size=cfg.batch_size,
+            shuffle=True,
+            drop_last=True,
+            num_workers=cfg.num_workers,
+            generator=generator,
+            persistent_workers=cfg.num_workers > 0,
+        )
+        source, restart = iter(loader), lambda: iter(loader)
+    while True:
+        empty = True
+        for batch in source:
+            empty = False
+            yield batch
+        if empty:
+            raise ValueError(
+                f"no training batch: {len(dataset)} frames make no full batch of {cfg.batch_size}; "
+                "lower --batch_size or record more demos"
             )
-            tmp = run_dir / ".checkpoint.tmp"
-            if tmp.exists():
-                shutil.rmtree(tmp)
-            policy.save_pretrained(tmp)
-            torch.save(optimizer.state_dict(), tmp / "optimizer.pt")
-            save_file({"torch": torch.get_rng_state()}, str(tmp / "rng_state.safetensors"))
-            (tmp / "state.json").write_text(json.dumps(state, indent=2))
-            old = run_dir / ".checkpoint.old"
-            if ckpt.exists():
-                ckpt.replace(old)
-            tmp.replace(ckpt)
-            if old.exists():
-                shutil.rmtree(old)
-            policy.train()
-    state["done"] = True
-    state["train_s"] = state.get("train_s", 0.0) + time.perf_counter() - t0
-    state_file.write_text(json.dumps(state, indent=2))
-    return state
+        source = restart()
+
+
+EVAL_CHUNK = 10  # episodes evaluated (and saved) at a time, rounded up to whole batches of envs
+
+
+def _eval_chunk(batch_size: int) -> int:
+    return batch_size * max(1, math.ceil(EVAL_CHUNK / batch_size))
+
+
+def finish_evaluation(cfg: BenchmarkConfig, run: Trainee, envs: Any, run_dir: Path, name: str) -> None:
+    """Run (or complete) the evaluation `run.state["pending_eval"]` names on the env seeds `eval_seed`,
+    `eval_seed + 1`, ... -- the same start states for every policy of the benchmark -- saving its per-episode
+    outcomes after every chunk (`eval_step<N>.json`), so an interrupted evaluation continues where it stopped;
+    then the evaluation goes into the run's state and checkpoint."""
+    pending = run.state["pending_eval"]
+    step = pending["step"]
+    n = cfg.eval.episodes_at(step, cfg.steps)
+    path = run_dir / f"eval_step{step}.json"
+    done = json.loads(path.read_text()) if path.exists() else {"seeds": [], "successes": [], "eval_s": 0.0}
+    expected = list(range(cfg.eval_seed, cfg.eval_seed + len(done["seeds"])))
+    if done["seeds"] != expected or len(done["successes"]) != len(done["seeds"]) or len(done["seeds"]) > n:
+        raise ValueError(
+            f"{path}: the saved episodes of this evaluation are not env seeds {cfg.eval_seed}.. in order (found "
+            f"{done['seeds'][:5]}... for {n} episodes); remove the file to evaluate step {step} again"
+        )
+    chunk = _eval_chunk(cfg.eval.batch_size)
+    while len(done["seeds"]) < n:
+        start, count = cfg.eval_seed + len(done["seeds"]), min(chunk, n - len(done["seeds"]))
+        t = time.perf_counter()
+        seeds, successes = episode_outcomes(evaluate(cfg, run, envs, count, start), start, count)
+        done["seeds"] += seeds
+        done["successes"] += successes
+        done["eval_s"] += time.perf_counter() - t
+        _write_json(path, done)
+    success = 100.0 * float(np.mean(done["successes"]))
+    run.state["evals"].append(
+        {
+            "step": step,
+            "success": success,
+            "train_loss": pending["train_loss"],
+            "eval_s": round(done["eval_s"], 2),
+            "n_episodes": n,
+            "seeds": done["seeds"],
+            "successes": done["successes"],
+        }  # fmt: skip
+    )
+    del run.state["pending_eval"]
+    _write_json(run_dir / "checkpoint" / "state.json", run.state)
+    path.unlink()
+    logger.info("%s | step %d: success %.1f %% (%d episodes)", name, step, success, n)
+
+
+def _write_json(path: Path, data: dict) -> None:
+    from lerobot_tfd.rundir import atomic_write_text
+
+    atomic_write_text(path, json.dumps(data, indent=2))
+
+
+def episode_outcomes(info: dict, start_seed: int, n: int) -> tuple[list[int], list[bool]]:
+    """(env seeds, successes) of the episodes of one `eval_policy_all` result on one task. LeRobot seeds its
+    episodes `start_seed`, `start_seed + 1`, ...; 0.7 also reports each episode's seed, which is checked."""
+    (task,) = info["per_task"]
+    metrics = task["metrics"]
+    successes = [bool(x) for x in metrics["successes"]]
+    seeds = list(range(start_seed, start_seed + n))
+    reported = [int(ep["seed"]) for ep in metrics.get("per_episode", []) if ep.get("seed") is not None]
+    if len(successes) != n or (reported and reported != seeds):
+        raise RuntimeError(
+            f"LeRobot's eval loop returned {len(successes)} episodes with seeds {reported[:5]}..., expected {n} "
+            f"episodes on env seeds {start_seed}..{start_seed + n - 1}"
+        )
+    return seeds, successes
+
+
+def evaluate(cfg: BenchmarkConfig, run: Trainee, envs: Any, n_episodes: int, start_seed: int) -> dict:
+    """`n_episodes` of `run.policy` in LeRobot's eval loop from env seed `start_seed` (then back to training),
+    on a fork of the RNG: evaluating does not change what training draws next."""
+    from lerobot.scripts.lerobot_eval import eval_policy_all
+
+    run.policy.eval()
+    try:
+        with torch.no_grad(), torch.random.fork_rng(devices=[]):
+            return eval_policy_all(
+                envs,
+                run.policy,
+                run.env_pre,
+                run.env_post,
+                run.pre,
+                run.post,
+                n_episodes,
+                start_seed=start_seed,
+            )
+    finally:
+        run.policy.train()
+
+
+def save_checkpoint(run: Trainee, ckpt: Path) -> None:
+    """Weights, optimizer, RNG and the evaluations so far in `ckpt`, replaced as a whole (`atomic_dir`)."""
+    from lerobot_tfd.rundir import atomic_dir
+
+    with atomic_dir(ckpt, what="benchmark checkpoint") as tmp:
+        run.policy.save_pretrained(tmp)
+        torch.save(run.optimizer.state_dict(), tmp / "optimizer.pt")
+        save_file({"torch": torch.get_rng_state()}, str(tmp / "rng_state.safetensors"))
+        (tmp / "state.json").write_text(json.dumps(run.state, indent=2))
 
 
 def _backbones() -> list[str]:
@@ -362,8 +621,9 @@ def ci95(values: list[float]) -> tuple[float, float]:
     return float(arr.mean()), float(stats.t.ppf(0.975, arr.size - 1) * arr.std(ddof=1) / math.sqrt(arr.size))
 
 
-def build_table(cfg: BenchmarkConfig, runs: list[dict]) -> tuple[dict, str]:
-    """Per (label, task): max over evaluations (mean over views and seeds) and last-3 mean +- CI over seeds."""
+def build_table(cfg: BenchmarkConfig, runs: list[dict]) -> tuple[dict, dict, str]:
+    """Per (label, task): max over evaluations (mean over views and seeds) and last-3 mean +- CI over seeds;
+    the paired differences against the first encoder (`paired_comparisons`); the markdown of both."""
     table: dict[str, dict[str, dict]] = {}
     for label in cfg.labels:
         table[label] = {}
@@ -387,8 +647,11 @@ def build_table(cfg: BenchmarkConfig, runs: list[dict]) -> tuple[dict, str]:
     lines = [
         f"# {cfg.suite} success rate (%), views {', '.join(cfg.views)}, seeds {cfg.seeds}",
         "",
-        f"{cfg.steps} BC steps, evaluation every {cfg.eval_every} on {cfg.eval.n_episodes} episodes, "
-        f"{cfg.demos} demos per task and view, {cfg.image_size}px.",
+        f"{cfg.steps} BC steps, evaluation every {cfg.eval_every} on {cfg.eval.n_episodes} episodes "
+        f"({cfg.eval.episodes_at(cfg.steps, cfg.steps)} at the last, on env seeds from {cfg.eval_seed}, the same for "
+        "every encoder), "
+        f"{cfg.demos} demos per task and view, {cfg.image_size}px"
+        + (f", evaluation episodes cut to {cfg.episode_length} steps." if cfg.episode_length else "."),
         "",
         "**Max over evaluations** (R3M's and the paper's number; mean over views and seeds):",
         "",
@@ -413,7 +676,98 @@ def build_table(cfg: BenchmarkConfig, runs: list[dict]) -> tuple[dict, str]:
             )
             + " |"
         )
-    return table, "\n".join(lines) + "\n"
+    paired = paired_comparisons(cfg, runs)
+    if paired:
+        lines += _paired_lines(cfg, paired)
+    return table, paired, "\n".join(lines) + "\n"
+
+
+def paired_comparisons(cfg: BenchmarkConfig, runs: list[dict]) -> dict:
+    """Every encoder against the first one (`labels[0]`) on the final evaluation's episodes, matched by
+    (task, view, env seed) within each training seed: per task, and over every task (`all`). One training
+    seed: paired bootstrap + exact McNemar; several: hierarchical bootstrap (seeds, then episodes). Runs of
+    policies trained for other tasks, views or action sizes are refused, as are unpaired episodes."""
+    from lerobot_tfd.comparison import check_comparable, compare, pair_by_seed
+
+    base = cfg.labels[0]
+    final = {
+        (r["label"], r["task"], r["view"], r["seed"]): r
+        for r in runs
+        if r["evals"] and "seeds" in r["evals"][-1]
+    }
+    out: dict[str, dict] = {}
+    for label in cfg.labels[1:]:
+        for task in [*cfg.tasks, "all"]:
+            per_seed = []
+            for seed in cfg.seeds:
+                arms: dict[str, dict] = {base: {}, label: {}}
+                for (lab, t, v, sd), r in final.items():
+                    if lab in arms and sd == seed and task in ("all", t):
+                        last = r["evals"][-1]
+                        arms[lab].update(
+                            {(t, v, x): ok for x, ok in zip(last["seeds"], last["successes"], strict=True)}
+                        )
+                        other = final.get((base if lab == label else label, t, v, sd))
+                        if other is not None and r.get("policy_config") and other.get("policy_config"):
+                            check_comparable(lab, r["policy_config"], other["label"], other["policy_config"])
+                if arms[base] or arms[label]:
+                    per_seed.append((arms[base], arms[label]))
+            if per_seed:
+                out.setdefault(label, {})[task] = compare(base, label, per_seed).to_json()
+                if task == "all":
+                    out[label]["power"] = power_for([pair_by_seed(a, b) for a, b in per_seed])
+    return out
+
+
+def power_for(paired_runs: list[tuple[list[float], list[float]]], delta: float = 0.03) -> dict:
+    """Variance components of measured paired differences and the (seeds, episodes) that would resolve `delta`."""
+    from lerobot_tfd.comparison import sample_size, variance_components
+
+    comps = variance_components(paired_runs)
+    return {
+        "delta": delta,
+        **comps,
+        "episodes_per_seed_needed": sample_size(delta, comps["episode"], comps["seed"]),
+    }
+
+
+def _paired_lines(cfg: BenchmarkConfig, paired: dict) -> list[str]:
+    base = cfg.labels[0]
+    head = "| encoder | " + " | ".join(cfg.tasks) + " | all tasks |"
+    lines = [
+        "",
+        f"**Paired difference against {base}** (success-rate points, final evaluation; every policy on the same "
+        "env seeds; 95 % interval: paired bootstrap for one training seed, hierarchical bootstrap over seeds and "
+        "episodes for several):",
+        "",
+        head,
+        "|---" * (len(cfg.tasks) + 2) + "|",
+    ]
+    for label, row in paired.items():
+        cells = []
+        for t in [*cfg.tasks, "all"]:
+            c = row.get(t)
+            cells.append(
+                f"{100 * c['diff']:+.1f} [{100 * c['ci95'][0]:+.1f}, {100 * c['ci95'][1]:+.1f}]" if c else "-"
+            )
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    lines.append("")
+    for label, row in paired.items():
+        c, pw = row["all"], row["power"]
+        mc = c["mcnemar"]
+        lines.append(
+            f"- {c['sentence']} ({c['seeds']} training seed(s); McNemar on the pooled pairs: {mc['b_only']} "
+            f"episodes only {label} solved, {mc['a_only']} only {base}, p = {mc['p_value']:.3g})"
+        )
+        need = ", ".join(
+            f"{s} seeds x {n if n is not None else 'no N'}" for s, n in pw["episodes_per_seed_needed"].items()
+        )
+        lines.append(
+            f"  - power: variance of a paired episode difference {pw['episode']:.3f}, between seeds {pw['seed']:.4f} "
+            f"(measured); a true {100 * pw['delta']:.0f}-point difference needs, at 80 % power and 5 % two-sided, "
+            f"episodes per seed: {need}"
+        )
+    return lines
 
 
 def plot_curves(cfg: BenchmarkConfig, runs: list[dict], path: Path) -> None:
@@ -452,88 +806,146 @@ def plot_curves(cfg: BenchmarkConfig, runs: list[dict], path: Path) -> None:
 
 
 # ---------------------------------------------------------------------------------------------- driver
+# What a resumed benchmark must share with the interrupted one (tasks, views and seeds may grow or shrink).
+RESUME_KEYS = (
+    "encoders",
+    "labels",
+    "suite",
+    "steps",
+    "eval_every",
+    "eval",
+    "demos",
+    "batch_size",
+    "lr",
+    "image_size",
+    "render",
+    "eval_seed",
+    "embed",
+    "episode_length",
+)
+
+
 def run_benchmark(cfg: BenchmarkConfig) -> dict:
+    """Every run of `cfg` (finished ones of an interrupted benchmark are kept), then the table, JSON and curves.
+    With `table_only`: the table of the runs finished so far, nothing trained."""
     out = Path(cfg.output_dir).expanduser()
-    config_file = out / "benchmark_config.json"
     current = dataclasses.asdict(cfg)
-    if out.exists() and any(out.iterdir()):
-        if not cfg.resume:
-            raise FileExistsError(
-                f"{out} exists; pass --resume=true to continue that benchmark, or another --output_dir"
-            )
-        saved = json.loads(config_file.read_text()) if config_file.exists() else {}
-        keys = (
-            "encoders",
-            "labels",
-            "suite",
-            "steps",
-            "eval_every",
-            "eval",
-            "demos",
-            "batch_size",
-            "lr",
-            "image_size",
-            "render",
-            "eval_seed",
-        )
-        differ = [k for k in keys if saved.get(k) != current.get(k)]
-        if differ:
-            raise ValueError(
-                f"cannot resume {out}: {', '.join(f'{k} was {saved.get(k)!r}, now {current.get(k)!r}' for k in differ)}"
-            )
+    if cfg.table_only:
+        return table_so_far(cfg, out)
+    _check_resume(cfg, out, current)
     out.mkdir(parents=True, exist_ok=True)
-    config_file.write_text(json.dumps(current, indent=2))
-    runs = []
+    (out / "benchmark_config.json").write_text(json.dumps(current, indent=2))
     t0 = time.perf_counter()
-    for task in cfg.tasks:
-        for view in cfg.views:
-            env_cfg, envs = make_eval_envs(cfg, task, view)
-            try:
-                for encoder, label in zip(cfg.encoders, cfg.labels, strict=True):
-                    for seed in cfg.seeds:
-                        run_dir = out / "runs" / label.replace("/", "_") / task / view / f"seed{seed}"
-                        run_dir.mkdir(parents=True, exist_ok=True)
-                        state = run_one(cfg, encoder, label, task, view, seed, envs, env_cfg, run_dir)
-                        runs.append(
-                            {
-                                "encoder": encoder,
-                                "label": label,
-                                "suite": cfg.suite,
-                                "task": task,
-                                "view": view,
-                                "seed": seed,
-                                "evals": state["evals"],
-                                "summary": summarize(state["evals"]),
-                            }
-                        )
-            finally:
-                for group in envs.values():
-                    for vec in group.values():
-                        vec.close()
-    table, markdown = build_table(cfg, runs)
+    runs = [run for task in cfg.tasks for view in cfg.views for run in _runs_of(cfg, out, task, view)]
+    table, paired, markdown = build_table(cfg, runs)
     (out / "results.md").write_text(markdown)
-    results = {"config": current, "table": table, "runs": runs, "seconds": round(time.perf_counter() - t0, 1)}
+    results = {"config": current, "table": table, "paired": paired, "runs": runs,
+               "seconds": round(time.perf_counter() - t0, 1)}  # fmt: skip
     (out / "results.json").write_text(json.dumps(results, indent=2))
     plot_curves(cfg, runs, out / f"curves_{cfg.suite}.png")
     logger.info("results in %s:\n%s", out, markdown)
     return results
 
 
-def _parse_and_run() -> None:
-    from lerobot.configs import parser
+def table_so_far(cfg: BenchmarkConfig, out: Path) -> dict:
+    """`results_so_far.md` / `.json` from the finished runs in `out` (which must hold this benchmark: same
+    protocol). Only (task, view, seed) groups every encoder has finished enter, so every difference is paired."""
+    from lerobot_tfd.rundir import check_same_settings
 
-    @parser.wrap()
-    def benchmark(cfg: BenchmarkConfig) -> None:
-        results = run_benchmark(cfg)
-        print((Path(cfg.output_dir) / "results.md").read_text())
-        print(f"took {results['seconds']} s; curves and per-run JSON in {cfg.output_dir}")
+    config_file = out / "benchmark_config.json"
+    if not config_file.is_file():
+        raise FileNotFoundError(f"{out}: no benchmark here (no benchmark_config.json)")
+    check_same_settings(
+        json.loads(config_file.read_text()), dataclasses.asdict(cfg), RESUME_KEYS, what=str(out)
+    )
+    runs, missing = [], []
+    for task in cfg.tasks:
+        for view in cfg.views:
+            for seed in cfg.seeds:
+                group = []
+                for encoder, label in zip(cfg.encoders, cfg.labels, strict=True):
+                    f = run_dir_of(out, label, task, view, seed) / "state.json"
+                    state = json.loads(f.read_text()) if f.is_file() else {}
+                    if not state.get("done"):
+                        break
+                    group.append(run_record(cfg, encoder, label, task, view, seed, state))
+                if len(group) == len(cfg.encoders):
+                    runs += group
+                else:
+                    missing.append(f"{task} {view} seed {seed}")
+    if not runs:
+        raise ValueError(f"{out}: no (task, view, seed) has finished for every encoder yet")
+    table, paired, markdown = build_table(cfg, runs)
+    if missing:
+        markdown += f"\n_Not finished yet (left out): {', '.join(missing)}._\n"
+    (out / "results_so_far.md").write_text(markdown)
+    results = {"config": dataclasses.asdict(cfg), "table": table, "paired": paired, "runs": runs,
+               "missing": missing}  # fmt: skip
+    (out / "results_so_far.json").write_text(json.dumps(results, indent=2))
+    return results
 
-    benchmark()
+
+def _check_resume(cfg: BenchmarkConfig, out: Path, current: dict) -> None:
+    """A non-empty `out` only with `--resume=true`, and then only with the same protocol (`RESUME_KEYS`)."""
+    if not (out.exists() and any(out.iterdir())):
+        return
+    if not cfg.resume:
+        raise FileExistsError(
+            f"{out} exists; pass --resume=true to continue that benchmark, or another --output_dir"
+        )
+    from lerobot_tfd.rundir import check_same_settings
+
+    config_file = out / "benchmark_config.json"
+    saved = json.loads(config_file.read_text()) if config_file.exists() else {}
+    check_same_settings(saved, current, RESUME_KEYS, what=str(out))
+
+
+def run_dir_of(out: Path, label: str, task: str, view: str, seed: int) -> Path:
+    """Where one (encoder, task, view, training seed) run keeps its checkpoint and `state.json`."""
+    return out / "runs" / label.replace("/", "_") / task / view / f"seed{seed}"
+
+
+def run_record(
+    cfg: BenchmarkConfig, encoder: str, label: str, task: str, view: str, seed: int, state: dict
+) -> dict:
+    """One run as the table, `results.json` and the paired comparison read it."""
+    return {"encoder": encoder, "label": label, "suite": cfg.suite, "task": task, "view": view, "seed": seed,
+            "evals": state["evals"], "summary": summarize(state["evals"]),
+            "policy_config": state.get("policy_config")}  # fmt: skip
+
+
+def _runs_of(cfg: BenchmarkConfig, out: Path, task: str, view: str) -> list[dict]:
+    """Every encoder and seed on (task, view), sharing one set of evaluation envs."""
+    env_cfg, envs = make_eval_envs(cfg, task, view)
+    runs = []
+    try:
+        for encoder, label in zip(cfg.encoders, cfg.labels, strict=True):
+            for seed in cfg.seeds:
+                run_dir = run_dir_of(out, label, task, view, seed)
+                run_dir.mkdir(parents=True, exist_ok=True)
+                state = run_one(cfg, encoder, label, task, view, seed, envs, env_cfg, run_dir)
+                runs.append(run_record(cfg, encoder, label, task, view, seed, state))
+    finally:
+        for group in envs.values():
+            for vec in group.values():
+                vec.close()
+    return runs
+
+
+def _benchmark_and_print(cfg: BenchmarkConfig) -> None:
+    results = run_benchmark(cfg)
+    if cfg.table_only:
+        print((Path(cfg.output_dir) / "results_so_far.md").read_text())
+        return
+    print((Path(cfg.output_dir) / "results.md").read_text())
+    print(f"took {results['seconds']} s; curves and per-run JSON in {cfg.output_dir}")
 
 
 def main() -> None:
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(asctime)s %(name)s: %(message)s")
-    _parse_and_run()
+    """`lerobot-tfd-benchmark` entry point."""
+    from lerobot_tfd.cli import run_cli
+
+    run_cli(BenchmarkConfig, _benchmark_and_print, prog="lerobot-tfd-benchmark")
 
 
 if __name__ == "__main__":

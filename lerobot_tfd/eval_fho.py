@@ -20,6 +20,7 @@ import torch
 from safetensors.torch import load_file
 from torch.utils.data import DataLoader
 
+from lerobot_tfd.cli import run_cli
 from lerobot_tfd.data.fho_dataset import FHODataset, fho_collate
 from lerobot_tfd.data.metrics import FHOMetrics
 from lerobot_tfd.encoders import TFDEncoder
@@ -60,12 +61,14 @@ def load_run(run: str | Path) -> tuple[TFDModel, TrainConfig, Path]:
             f"{run}: no TFD checkpoint (expected {ckpt}/model.safetensors and training_state.json)"
         )
     ckpt = ckpt.resolve()
-    cfg = draccus.decode(TrainConfig, json.loads((ckpt / "train_config.json").read_text()))
+    saved = json.loads((ckpt / "train_config.json").read_text())
+    saved.pop("tasks", None)  # older runs kept a copy of `decoder.tasks` at the top level
+    cfg = draccus.decode(TrainConfig, saved)
     state = json.loads((ckpt / "training_state.json").read_text())
     encoder = TFDEncoder(**state["encoder_args"])
     model = TFDModel(encoder, cfg.decoder)
     weights = load_file(str(ckpt / "model.safetensors"))
-    model.load_state_dict({k[6:]: v for k, v in weights.items() if k.startswith("model.")}, strict=True)
+    model.load_state_dict({k.removeprefix("model."): v for k, v in weights.items() if k.startswith("model.")})
     return model.eval(), cfg, ckpt
 
 
@@ -102,25 +105,19 @@ def evaluate(cfg: EvalFHOConfig) -> dict:
     return result
 
 
-def _run() -> None:
-    from lerobot.configs import parser
-
-    @parser.wrap()
-    def eval_fho(cfg: EvalFHOConfig) -> None:
-        result = evaluate(cfg)
-        for key, value in result.items():
-            note = {
-                "pnr_error_official_s": "  (Ego4D keyframe_distance mapping)",
-                "pnr_error_exact_s": "  (frames really sampled)",
-            }.get(key, "")
-            print(f"{key}: {value}{note}")
-
-    eval_fho()
+def _evaluate_and_print(cfg: EvalFHOConfig) -> None:
+    result = evaluate(cfg)
+    for key, value in result.items():
+        note = {
+            "pnr_error_official_s": "  (Ego4D keyframe_distance mapping)",
+            "pnr_error_exact_s": "  (frames really sampled)",
+        }.get(key, "")
+        print(f"{key}: {value}{note}")
 
 
 def main() -> None:
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    _run()
+    """`lerobot-tfd-eval-fho` entry point."""
+    run_cli(EvalFHOConfig, _evaluate_and_print, prog="lerobot-tfd-eval-fho")
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ import math
 import platform
 import re
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -168,153 +169,297 @@ def _inline(text: str) -> str:
     return re.sub(r"\*\*([^*]+)\*\*", r"<b>\1</b>", out)
 
 
-def write_report(cfg: Any, out: Path, steps: list[Any]) -> dict:
-    """Write `report.md`, `report.html` and `report.json` for the demo in `out`; returns `report.json`'s dict."""
-    from lerobot_tfd.demo import BUDGETS, EVAL_SEED
+# ---------------------------------------------------------------------------------------------- the numbers
+LABELS = ("base", "tfd")  # the demo's two policies / encoders
 
-    budget = BUDGETS[cfg.budget]
-    summary = json.loads((out / "finetune" / "train_summary.json").read_text())
-    metrics = json.loads((out / "analysis" / "metrics.json").read_text())
-    labels = ["base", "tfd"]
-    success = {}
-    for label in labels:
-        info = json.loads((out / f"eval_{label}" / "eval_info.json").read_text())
-        flags = eval_successes(info)
-        k, n = sum(flags), len(flags)
-        lo, hi = wilson_ci(k, n)
-        success[label] = {"successes": k, "episodes": n, "rate": k / n if n else float("nan"), "ci95": [lo, hi],
-                          "pc_success_lerobot": info["overall"]["pc_success"]}  # fmt: skip
+
+@dataclass
+class Sources:
+    """The files the demo's steps wrote, read once: `demo.json` (settings, budget as used, eval seed, the
+    steps' titles and commands), the fine-tuning summary, the analysis metrics and each `eval_info.json`."""
+
+    out: Path
+    demo: dict
+    summary: dict
+    metrics: dict
+    eval_info: dict[str, dict]
+    policy_configs: dict[str, dict]
+
+    @classmethod
+    def read(cls, out: Path) -> Sources:
+        def load(rel: str) -> dict:
+            return json.loads((out / rel).read_text())
+
+        return cls(
+            out,
+            load("demo.json"),
+            load("finetune/train_summary.json"),
+            load("analysis/metrics.json"),
+            {label: load(f"eval_{label}/eval_info.json") for label in LABELS},
+            {label: load(f"bc_{label}/checkpoints/last/pretrained_model/config.json") for label in LABELS},
+        )
+
+    @property
+    def settings(self) -> dict:
+        return self.demo["settings"]
+
+
+def success_rates(info: dict) -> dict:
+    """Successes, episodes, rate and Wilson 95 % interval of one `eval_info.json` (and LeRobot's own %)."""
+    flags = eval_successes(info)
+    k, n = sum(flags), len(flags)
+    lo, hi = wilson_ci(k, n)
+    return {"successes": k, "episodes": n, "rate": k / n if n else float("nan"), "ci95": [lo, hi],
+            "pc_success_lerobot": info["overall"]["pc_success"]}  # fmt: skip
+
+
+def analysis_numbers(entry: dict) -> dict:
+    """One encoder's CAM mass and separability (with intervals) from the analysis' `metrics.json`."""
+    mass, sep = entry.get("cam_mass") or {}, entry["separability"]
+    return {
+        "cam_mass": mass.get("mean"),
+        "cam_mass_ci95": mass.get("ci95"),
+        "uniform_floor": mass.get("floor"),
+        "probe_balanced_accuracy": sep["probe_balanced_accuracy"],
+        "probe_ci95": sep["probe_ci95"],
+        "silhouette": sep["silhouette"],
+        "silhouette_ci95": sep["silhouette_ci95"],
+    }
+
+
+def encoder_origin(policy_config: dict) -> dict:
+    """Which weights a policy's encoder started from, read from the saved policy's `resolved_encoder`."""
+    enc = policy_config.get("resolved_encoder") or {}
+    fine = enc.get("fine_tuning") or {}
+    return {
+        "backbone": enc.get("backbone"),
+        "image_size": enc.get("image_size"),
+        "source_checkpoint": enc.get("source_checkpoint"),
+        "tfd_fine_tuned": bool(fine),
+        "tfd_tasks": fine.get("tasks"),
+        "tfd_steps": fine.get("steps"),
+        "tfd_base_encoder": fine.get("base_encoder"),
+    }
+
+
+def describe_origin(origin: dict) -> str:
+    source = origin["source_checkpoint"]
+    weights = f"the weights of `{Path(source).name}`" if source else "a random initialisation"
+    text = f"`{origin['backbone']}` at {origin['image_size']} px, from {weights}"
+    if origin["tfd_fine_tuned"]:
+        text += f", then fine-tuned with the Task Fusion Decoder (tasks `{origin['tfd_tasks']}`, {origin['tfd_steps']} steps)"
+    return text
+
+
+def step_seconds(out: Path, names: list[str]) -> dict[str, float | None]:
+    """Each step's duration from `steps/<step>.json` (None for a step that has no record)."""
     seconds = {}
-    for step in steps:
-        rec = out / "steps" / f"{step.name}.json"
-        seconds[step.name] = json.loads(rec.read_text())["seconds"] if rec.exists() else None
-    bc_curves = {
-        label: bc_loss_curve(out / "logs" / f"bc_{label}.log", budget["bc"]["log_freq"]) for label in labels
-    }
-    curves = _plot_curves(out / "training_curves.png", summary["history"], bc_curves)
-    analysis = {
-        label: {
-            "cam_mass": (e.get("cam_mass") or {}).get("mean"),
-            "cam_mass_ci95": (e.get("cam_mass") or {}).get("ci95"),
-            "uniform_floor": (e.get("cam_mass") or {}).get("floor"),
-            "probe_balanced_accuracy": e["separability"]["probe_balanced_accuracy"],
-            "probe_ci95": e["separability"]["probe_ci95"],
-            "silhouette": e["separability"]["silhouette"],
-            "silhouette_ci95": e["separability"]["silhouette_ci95"],
-        }
-        for label, e in metrics["encoders"].items()
-    }
-    val = summary.get("validation") or {}
-    perception = {
-        k: val.get(k)
-        for k in ("oscc_accuracy", "pnr_error_exact_s", "pnr_error_official_s", "scod_ap", "scod_ap50")
-    }
-    headline = {
-        "budget": cfg.budget,
-        "task": cfg.task,
-        "camera": cfg.camera,
-        "seed": cfg.seed,
-        "success": success,
-        "perception": perception,
-        "analysis": analysis,
-        "seconds": seconds,
+    for name in names:
+        rec = out / "steps" / f"{name}.json"
+        seconds[name] = json.loads(rec.read_text())["seconds"] if rec.exists() else None
+    return seconds
+
+
+def paired(src: Sources) -> tuple[dict, dict[str, dict]]:
+    """The paired comparison tfd - base on the episodes both policies ran on the same env seeds (refused for
+    policies trained for other tasks, views or action sizes, and for unpaired episodes), and each policy's
+    per-episode outcomes ({env seed: success})."""
+    from lerobot_tfd.comparison import check_comparable, compare, lerobot_eval_outcomes
+
+    check_comparable("base", src.policy_configs["base"], "tfd", src.policy_configs["tfd"])
+    outcomes = {label: lerobot_eval_outcomes(src.eval_info[label], src.demo["eval_seed"]) for label in LABELS}
+    comparison = compare("base", "tfd", [(outcomes["base"], outcomes["tfd"])])
+    return comparison.to_json(), {label: {str(k): v for k, v in o.items()} for label, o in outcomes.items()}
+
+
+def gather(src: Sources) -> dict:
+    """`report.json`'s dict: every number of the report, read from the files the steps wrote."""
+    val = src.summary.get("validation") or {}
+    difference, episodes = paired(src)
+    perception_keys = ("oscc_accuracy", "pnr_error_exact_s", "pnr_error_official_s", "scod_ap", "scod_ap50")
+    return {
+        "budget": src.settings["budget"],
+        "task": src.settings["task"],
+        "camera": src.settings["camera"],
+        "seed": src.settings["seed"],
+        "success": {label: success_rates(src.eval_info[label]) for label in LABELS},
+        "paired": difference,
+        "episodes": episodes,
+        "encoders": {label: encoder_origin(src.policy_configs[label]) for label in LABELS},
+        "perception": {k: val.get(k) for k in perception_keys},
+        "analysis": {label: analysis_numbers(e) for label, e in src.metrics["encoders"].items()},
+        "seconds": step_seconds(src.out, [s["name"] for s in src.demo["steps"]]),
         "versions": versions(),
     }
-    (out / "report.json").write_text(json.dumps(headline, indent=2))
 
-    d = _Doc(out)
-    title = "lerobot_tfd demo: Task Fusion Decoder fine-tuning, then a LeRobot policy on it"
-    d.h(1, title)
-    total = sum(v for v in seconds.values() if v)
+
+def write_report(out: Path) -> dict:
+    """Write `report.json`, `report.md` and `report.html` of the demo in `out`; returns `report.json`'s dict."""
+    src = Sources.read(out)
+    headline = gather(src)
+    (out / "report.json").write_text(json.dumps(headline, indent=2))
+    render(src, headline)
+    return headline
+
+
+# ---------------------------------------------------------------------------------------------- the document
+TITLE = "lerobot_tfd demo: Task Fusion Decoder fine-tuning, then a LeRobot policy on it"
+
+
+def render(src: Sources, headline: dict) -> None:
+    """`report.md` and `report.html` of the numbers `headline` (`gather`'s) and the figures of the steps."""
+    d = _Doc(src.out)
+    d.h(1, TITLE)
+    _headline(d, headline)
+    _intro(d, src.settings, headline)
+    _success_section(d, src, headline)
+    _perception_section(d, src.summary, headline["perception"])
+    _curves_section(d, src)
+    _analysis_section(d, src, headline["analysis"])
+    _reproduce_section(d, src.demo["steps"], headline["seconds"])
+    d.h(2, "Versions")
+    d.table(["component", "version"], [[k, v] for k, v in headline["versions"].items()])
+    d.write(TITLE)
+
+
+def _headline(d: _Doc, headline: dict) -> None:
+    p, s = headline["paired"], headline["success"]
+    lo, hi = p["ci95"]
     d.p(
-        f"Budget `{cfg.budget}`, seed {cfg.seed}, task `{cfg.task}` (view `{cfg.camera}`); {total / 60:.1f} min of steps. "
-        "An `r3m-resnet18` encoder was fine-tuned with the Task Fusion Decoder on "
+        f"**Headline -- does TFD fine-tuning help this policy?** Success {_fmt(s['tfd']['rate'])} (TFD) vs "
+        f"{_fmt(s['base']['rate'])} (base) on the same {p['episodes']} start states: paired difference "
+        f"**{100 * p['diff']:+.1f} points, 95 % interval [{100 * lo:+.1f}, {100 * hi:+.1f}]** ({p['method']}; "
+        f"exact McNemar p = {p['mcnemar']['p_value']:.3g}, {p['mcnemar']['b_only']} episodes only TFD solved, "
+        f"{p['mcnemar']['a_only']} only the base). {p['sentence']}"
         + (
-            f"the FHO data in `{cfg.fho_root}`"
-            if cfg.fho_root
-            else "simulated human-object-interaction clips"
-        )
-        + "; behaviour-cloning policies (`tfd_bc`) were trained with LeRobot on the base and on the fine-tuned "
-        "encoder from the same demonstrations and seed, and evaluated in LeRobot's eval loop on held-out seeds. "
-        + (
-            "The base encoder is the original R3M checkpoint given."
-            if cfg.base_weights
-            else "No pretrained weights exist on this machine, so the base is a **random-init** ResNet-18 and the "
-            "fine-tuning starts from it: this compares 'TFD fine-tuned' with 'not trained', not with real R3M."
-        )
+            " One training seed and one task: this is a small-sample check, not the paper's claim; "
+            "`scripts/paper_claim.sh` measures that with power."
+            if p["seeds"] == 1
+            else ""
+        )  # fmt: skip
     )
+
+
+def _intro(d: _Doc, cfg: dict, headline: dict) -> None:
+    total = sum(v for v in headline["seconds"].values() if v)
+    data = (
+        f"the FHO data in `{cfg['fho_root']}`"
+        if cfg["fho_root"]
+        else "simulated human-object-interaction clips"
+    )
+    base, tfd = headline["encoders"]["base"], headline["encoders"]["tfd"]
+    caveat = (
+        ""
+        if base["source_checkpoint"]
+        else " The base has **no pretrained weights** (a random initialisation): this compares 'TFD fine-tuned' "
+        "with 'not trained', not a pretrained encoder with its TFD fine-tuning."
+    )
+    d.p(
+        f"Budget `{cfg['budget']}`, seed {cfg['seed']}, task `{cfg['task']}` (view `{cfg['camera']}`); "
+        f"{total / 60:.1f} min of steps. The base encoder was fine-tuned with the Task Fusion Decoder on {data}; "
+        "behaviour-cloning policies (`tfd_bc`) were trained with LeRobot on the base and on the fine-tuned "
+        "encoder from the same demonstrations and seed, and evaluated in LeRobot's eval loop on held-out seeds."
+        f"{caveat}"
+    )
+    d.p(
+        f"**Base policy's encoder:** {describe_origin(base)}. **TFD policy's encoder:** {describe_origin(tfd)}."
+    )
+
+
+def _success_section(d: _Doc, src: Sources, headline: dict) -> None:
     d.h(2, "Success rates (lerobot-eval, held-out seeds)")
     rows = []
-    for label in labels:
-        s = success[label]
+    for label in LABELS:
+        s = headline["success"][label]
         rows.append([f"tfd_bc on {label}", f"{s['successes']} / {s['episodes']}", _fmt(s["rate"]),
                      f"[{_fmt(s['ci95'][0])}, {_fmt(s['ci95'][1])}]"])  # fmt: skip
-    d.table(["policy", "successes", "success rate", "95% CI (Wilson)"], rows)
-    d.p(
-        f"Environment seeds from {EVAL_SEED + cfg.seed} (demonstrations use seeds from {cfg.seed}); success is MetaWorld's at the final step of each "
-        "episode (R3M's protocol, `tfd_metaworld`)."
-    )
-    d.h(2, "Perception of the fine-tuned model (simulated validation clips)")
+    p = headline["paired"]
+    rows.append(["tfd - base (paired)", f"{p['mcnemar']['b_only']} vs {p['mcnemar']['a_only']} discordant",
+                 f"{100 * p['diff']:+.1f} points", f"[{100 * p['ci95'][0]:+.1f}, {100 * p['ci95'][1]:+.1f}] "
+                 "(paired bootstrap)"])  # fmt: skip
     d.table(
-        ["OSCC accuracy", "PNR error (s, frames sampled)", "PNR error (s, Ego4D mapping)", "SCOD AP", "SCOD AP50"],
-        [[_fmt(perception["oscc_accuracy"]), _fmt(perception["pnr_error_exact_s"]),
-          _fmt(perception["pnr_error_official_s"]), _fmt(perception["scod_ap"]), _fmt(perception["scod_ap50"])]],
-    )  # fmt: skip
-    d.p(f"Uncertainty weights at the end (sigma): {', '.join(f'{k} {v:.3f}' for k, v in summary['sigmas'].items())}; "
-        f"training data: {summary['train_counts']}.")  # fmt: skip
-    d.h(2, "Training curves")
-    d.image(curves, "Left: fusion fine-tuning losses; right: tfd_bc training loss (log scale).")
-    d.h(2, "Representation analysis (held-out simulated episodes)")
-    arows = []
-    for label, a in analysis.items():
-        mass = (
-            "--"
-            if a["cam_mass"] is None
-            else f"{a['cam_mass']:.3f} [{a['cam_mass_ci95'][0]:.3f}, {a['cam_mass_ci95'][1]:.3f}]"
-        )
-        arows.append([label, mass, _fmt(a["uniform_floor"]),
-                      f"{a['probe_balanced_accuracy']:.3f} [{a['probe_ci95'][0]:.3f}, {a['probe_ci95'][1]:.3f}]",
-                      f"{a['silhouette']:.3f} [{a['silhouette_ci95'][0]:.3f}, {a['silhouette_ci95'][1]:.3f}]"])  # fmt: skip
+        ["policy", "successes", "success rate", "95% CI (Wilson; paired bootstrap for the difference)"], rows
+    )
+    d.p(
+        f"Both policies ran on the same start states: environment seeds {src.demo['eval_seed']}.. (demonstrations "
+        f"use seeds from {src.settings['seed']}); success is MetaWorld's at the final step of each episode (R3M's "
+        "protocol, `tfd_metaworld`). Per-episode outcomes are in `report.json` (`episodes`)."
+    )
+
+
+def _perception_section(d: _Doc, summary: dict, perception: dict) -> None:
+    d.h(2, "Perception of the fine-tuned model (simulated validation clips)")
+    keys = ("oscc_accuracy", "pnr_error_exact_s", "pnr_error_official_s", "scod_ap", "scod_ap50")
     d.table(
         [
-            "encoder",
-            "CAM mass in boxes [95% CI]",
-            "uniform floor",
-            "before/after probe [95% CI]",
-            "silhouette [95% CI]",
+            "OSCC accuracy",
+            "PNR error (s, frames sampled)",
+            "PNR error (s, Ego4D mapping)",
+            "SCOD AP",
+            "SCOD AP50",
         ],
-        arows,
+        [[_fmt(perception[k]) for k in keys]],
     )
-    d.p(f"{metrics['frames']['frames']} frames of {metrics['frames']['episodes']} episodes: {metrics['source']}. "
-        f"CAM: {metrics['cam']['method']} of the embedding's `{metrics['cam']['target']}` at "
-        f"{', '.join(sorted(set(metrics['cam']['layers'].values())))}.")  # fmt: skip
+    sigmas = ", ".join(f"{k} {v:.3f}" for k, v in summary["sigmas"].items())
+    d.p(f"Uncertainty weights at the end (sigma): {sigmas}; training data: {summary['train_counts']}.")
+
+
+def _curves_section(d: _Doc, src: Sources) -> None:
+    log_freq = src.demo["budget"]["bc"]["log_freq"]
+    bc = {label: bc_loss_curve(src.out / "logs" / f"bc_{label}.log", log_freq) for label in LABELS}
+    curves = _plot_curves(src.out / "training_curves.png", src.summary["history"], bc)
+    d.h(2, "Training curves")
+    d.image(curves, "Left: fusion fine-tuning losses; right: tfd_bc training loss (log scale).")
+
+
+def _with_ci(value: float, ci: list[float]) -> str:
+    return f"{value:.3f} [{ci[0]:.3f}, {ci[1]:.3f}]"
+
+
+def _analysis_section(d: _Doc, src: Sources, analysis: dict) -> None:
+    d.h(2, "Representation analysis (held-out simulated episodes)")
+    rows = []
+    for label, a in analysis.items():
+        mass = "--" if a["cam_mass"] is None else _with_ci(a["cam_mass"], a["cam_mass_ci95"])
+        rows.append([label, mass, _fmt(a["uniform_floor"]),
+                     _with_ci(a["probe_balanced_accuracy"], a["probe_ci95"]),
+                     _with_ci(a["silhouette"], a["silhouette_ci95"])])  # fmt: skip
+    header = ["encoder", "CAM mass in boxes [95% CI]", "uniform floor", "before/after probe [95% CI]",
+              "silhouette [95% CI]"]  # fmt: skip
+    d.table(header, rows)
+    m = src.metrics
+    d.p(f"{m['frames']['frames']} frames of {m['frames']['episodes']} episodes: {m['source']}. "
+        f"CAM: {m['cam']['method']} of the embedding's `{m['cam']['target']}` at "
+        f"{', '.join(sorted(set(m['cam']['layers'].values())))}.")  # fmt: skip
     for name, caption in (("gradcam.png", "Grad-CAM: original, base, fine-tuned (after the state change)."),
                           ("tsne.png", "t-SNE of per-frame embeddings, before / after the state change.")):  # fmt: skip
-        if (out / "analysis" / name).exists():
-            d.image(out / "analysis" / name, caption)
+        if (src.out / "analysis" / name).exists():
+            d.image(src.out / "analysis" / name, caption)
+
+
+SCALE_UP = (
+    "# the whole pipeline at paper scale on real Ego4D FHO\n"
+    "lerobot-tfd-demo --budget=full --fho_root=/data/ego4d/v2 --output_dir=outputs/tfd_full\n\n"
+    "# fusion fine-tuning on several GPUs\n"
+    "accelerate launch --num_processes=4 -m lerobot_tfd.train --encoder=r3m-resnet50 \\\n"
+    "    --encoder_weights=~/.r3m/r3m_50/model.pt --data.root=/data/ego4d/v2 --steps=20000 --batch_size=16 \\\n"
+    "    --output_dir=outputs/tfd_r3m50 --push_to_hub=true --repo_id=<user>/tfd-r3m50\n\n"
+    "# the policy on the Hub encoder, trained and pushed by LeRobot\n"
+    "lerobot-train --policy.type=tfd_bc --policy.encoder=<user>/tfd-r3m50 --dataset.repo_id=<user>/<demos> \\\n"
+    "    --steps=20000 --policy.push_to_hub=true --policy.repo_id=<user>/tfd_bc_drawer\n\n"
+    "# the paper's benchmark table\n"
+    "lerobot-tfd-benchmark --encoders='[r3m-resnet50, <user>/tfd-r3m50]' --suite=metaworld --seeds='[0,1,2]'"
+)
+
+
+def _reproduce_section(d: _Doc, steps: list[dict], seconds: dict) -> None:
     d.h(2, "What ran, and how to reproduce or scale it up")
     d.table(
         ["step", "seconds", "log"],
-        [[s.name, _fmt(seconds.get(s.name), 0), f"`logs/{s.name}.log`"] for s in steps],
+        [[s["name"], _fmt(seconds.get(s["name"]), 0), f"`logs/{s['name']}.log`"] for s in steps],
     )
-    d.code("\n\n".join(f"# {s.name}: {s.title}\n{s.command()}" for s in steps))
+    d.code("\n\n".join(f"# {s['name']}: {s['title']}\n{s['command']}" for s in steps))
     d.p(
         "Scale up: real Ego4D FHO (annotations + `full_scale/` or `clips/`), the paper's budget, GPUs, the Hub:"
     )
-    d.code(
-        "# the whole pipeline at paper scale on real Ego4D FHO\n"
-        "lerobot-tfd-demo --budget=full --fho_root=/data/ego4d/v2 --output_dir=outputs/tfd_full\n\n"
-        "# fusion fine-tuning on several GPUs\n"
-        "accelerate launch --num_processes=4 -m lerobot_tfd.train --encoder=r3m-resnet50 \\\n"
-        "    --encoder_weights=~/.r3m/r3m_50/model.pt --data.root=/data/ego4d/v2 --steps=20000 --batch_size=16 \\\n"
-        "    --output_dir=outputs/tfd_r3m50 --push_to_hub=true --repo_id=<user>/tfd-r3m50\n\n"
-        "# the policy on the Hub encoder, trained and pushed by LeRobot\n"
-        "lerobot-train --policy.type=tfd_bc --policy.encoder=<user>/tfd-r3m50 --dataset.repo_id=<user>/<demos> \\\n"
-        "    --steps=20000 --policy.push_to_hub=true --policy.repo_id=<user>/tfd_bc_drawer\n\n"
-        "# the paper's benchmark table\n"
-        "lerobot-tfd-benchmark --encoders='[r3m-resnet50, <user>/tfd-r3m50]' --suite=metaworld --seeds='[0,1,2]'"
-    )
-    d.h(2, "Versions")
-    d.table(["component", "version"], [[k, v] for k, v in headline["versions"].items()])
-    d.write(title)
-    return headline
+    d.code(SCALE_UP)

@@ -1,6 +1,6 @@
 """`lerobot-tfd-train`: fine-tune a visual encoder with the Task Fusion Decoder on FHO clips.
 
-    lerobot-tfd-train --encoder=r3m-resnet18 --data.root=data/sim_fho --tasks=all --steps=2000 --batch_size=8
+    lerobot-tfd-train --encoder=r3m-resnet18 --data.root=data/sim_fho --decoder.tasks=all --steps=2000 --batch_size=8
     accelerate launch --num_processes=4 -m lerobot_tfd.train --encoder=egovlp-timesformer \\
         --encoder_weights=egovlp.pth --data.root=/data/ego4d/v1 --batch_size=16 --steps=60000
 
@@ -13,14 +13,11 @@ and the position in the data. At the end the fine-tuned encoder -- the decoder d
 `TFDEncoder` in `output_dir/encoder/` with a model card, and optionally pushed to the Hub.
 """
 
-# No `from __future__ import annotations`: LeRobot's `parser.wrap` reads the config class off `train`'s annotation.
-
 import dataclasses
 import json
 import logging
 import math
 import os
-import shutil
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterator
@@ -31,13 +28,15 @@ from typing import Any
 
 import torch
 from safetensors.torch import load_file, save_file
-from torch.utils.data import DataLoader, Sampler
+from torch.utils.data import DataLoader, Sampler, Subset
 from tqdm import tqdm
 
-from lerobot_tfd.data.fho_dataset import FHODataset, fho_collate
+from lerobot_tfd.cli import run_cli
+from lerobot_tfd.data.fho_dataset import EmptySplitError, FHODataset, fho_collate
 from lerobot_tfd.data.metrics import FHOMetrics
 from lerobot_tfd.encoders import load_encoder
 from lerobot_tfd.fusion import FusionConfig, TFDCriterion, TFDModel
+from lerobot_tfd.rundir import atomic_dir, check_same_settings, clean_stale_in
 
 logger = logging.getLogger("lerobot_tfd.train")
 
@@ -86,8 +85,8 @@ class TrainConfig:
     Args:
         encoder: backbone name, saved TFDEncoder directory or Hub id.
         encoder_weights: original R3M / MVP / EgoVLP checkpoint to import into the backbone.
-        tasks: `all`, `time` (OSCC + PNR) or `spatial` (SCOD).
-        decoder: Task Fusion Decoder settings (`--decoder.num_layers=...`); `decoder.num_frames` is T.
+        decoder: Task Fusion Decoder settings (`--decoder.num_layers=...`): `decoder.tasks` is the task set
+            (`all`, `time` = OSCC + PNR, `spatial` = SCOD; the paper's ablations) and `decoder.num_frames` is T.
         data: FHO data settings (`--data.root=...`).
         freeze_encoder: train only the decoder (a probe; the paper fine-tunes the encoder).
         steps, batch_size, grad_accum_steps: optimizer steps, clips per process and step, accumulation.
@@ -103,7 +102,6 @@ class TrainConfig:
 
     encoder: str = "r3m-resnet18"
     encoder_weights: str | None = None
-    tasks: str = "all"
     decoder: FusionConfig = field(default_factory=FusionConfig)
     data: DataConfig = field(default_factory=DataConfig)
     freeze_encoder: bool = False
@@ -131,8 +129,6 @@ class TrainConfig:
     wandb: WandbConfig = field(default_factory=WandbConfig)
 
     def __post_init__(self) -> None:
-        self.decoder.tasks = self.tasks
-        self.decoder.__post_init__()
         if self.steps < 1 or self.batch_size < 1 or self.grad_accum_steps < 1:
             raise ValueError(
                 f"`steps`, `batch_size`, `grad_accum_steps` must be >= 1 (got {self.steps}, "
@@ -148,13 +144,12 @@ class TrainConfig:
             raise ValueError("`push_to_hub=true` needs `--repo_id=<namespace>/<name>`")
         if self.output_dir is None:
             stamp = datetime.now().strftime("%Y-%m-%d/%H-%M-%S")
-            self.output_dir = f"outputs/tfd/{stamp}_{Path(self.encoder).name}_{self.tasks}"
+            self.output_dir = f"outputs/tfd/{stamp}_{Path(self.encoder).name}_{self.decoder.tasks}"
 
     # Fields that must agree between a run and its resumption (everything that shapes weights or data order).
     RESUME_KEYS = (
         "encoder",
         "encoder_weights",
-        "tasks",
         "decoder",
         "data",
         "freeze_encoder",
@@ -192,12 +187,90 @@ class EpochSampler(Sampler[int]):
         return self.size
 
 
+class SkipLog:
+    """Clips left out for unreadable frames (`--data.skip_bad`): unique clip ids by split and reason, merged over
+    the processes for the end report and `train_summary.json`. Batches with no readable clip on some process
+    are skipped on every process (they cannot make a step) and counted too."""
+
+    def __init__(self, saved: dict | None = None) -> None:
+        self.clips: dict[str, dict[str, set[str]]] = defaultdict(lambda: defaultdict(set))
+        self.empty_batches = 0
+        for split, reasons in (saved or {}).get("clips", {}).items():
+            for reason, ids in reasons.items():
+                self.clips[split][reason] |= set(ids)
+        self.empty_batches = int((saved or {}).get("empty_batches", 0))
+
+    def add(self, skipped: list[dict]) -> None:
+        for s in skipped:
+            self.clips[s["split"]][s["reason"]].add(s["clip_id"])
+
+    def merged(self, accelerator: Any) -> dict[str, Any]:
+        """The union over the processes as JSON (a collective: every process must call it)."""
+        from accelerate.utils import gather_object
+
+        union = SkipLog()
+        for part in gather_object([self.to_json()]):
+            other = SkipLog(part)
+            for split, reasons in other.clips.items():
+                for reason, ids in reasons.items():
+                    union.clips[split][reason] |= ids
+            union.empty_batches = max(union.empty_batches, other.empty_batches)
+        return union.to_json()
+
+    def to_json(self) -> dict[str, Any]:
+        clips = {
+            split: {r: sorted(ids) for r, ids in reasons.items()} for split, reasons in self.clips.items()
+        }
+        return {"clips": clips, "empty_batches": self.empty_batches}
+
+    @staticmethod
+    def report(merged: dict[str, Any]) -> dict[str, Any]:
+        """What `train_summary.json` says: clips by split and reason (with up to 100 ids each)."""
+        return {
+            "unreadable_clips": {
+                split: {reason: {"clips": len(ids), "ids": ids[:100]} for reason, ids in reasons.items()}
+                for split, reasons in merged["clips"].items()
+            },
+            "batches_without_readable_clips": merged["empty_batches"],
+        }
+
+
+@dataclass
+class TrainState:
+    """Where a run is: optimizer steps done, the epoch and the batches of it consumed, the log history and the
+    last checkpoint written (saved in every checkpoint's `training_state.json`)."""
+
+    step: int = 0
+    epoch: int = 0
+    batch_in_epoch: int = 0
+    history: list[dict] = field(default_factory=list)
+    last_checkpoint: Path | None = None
+    skips: SkipLog = field(default_factory=SkipLog)
+
+    def position(self) -> dict[str, Any]:
+        return {"epoch": self.epoch, "batch_in_epoch": self.batch_in_epoch, "history": self.history}
+
+    def restore(self, saved: dict, checkpoint: Path) -> None:
+        self.step, self.epoch = saved["step"], saved["epoch"]
+        self.batch_in_epoch, self.history = saved["batch_in_epoch"], saved["history"]
+        self.skips = SkipLog(saved.get("skipped"))
+        self.last_checkpoint = checkpoint
+
+
+@dataclass
+class Loaders:
+    train_set: FHODataset
+    val_set: FHODataset | None
+    sampler: EpochSampler
+    train: DataLoader
+    val: DataLoader | None
+
+
 def build_datasets(cfg: TrainConfig, image_size: int) -> tuple[FHODataset, FHODataset | None]:
-    tasks = cfg.decoder.active_tasks
     common = dict(
         num_frames=cfg.decoder.num_frames,
         image_size=image_size,
-        tasks=tasks,
+        tasks=cfg.decoder.active_tasks,
         source=cfg.data.source,
         skip_bad=cfg.data.skip_bad,
         classes=tuple(cfg.decoder.scod_classes),
@@ -218,24 +291,42 @@ def build_datasets(cfg: TrainConfig, image_size: int) -> tuple[FHODataset, FHODa
             val = FHODataset(cfg.data.root, cfg.data.val_split, train=False, **common)
         except FileNotFoundError as e:
             logger.warning("no validation split: %s", e)
+        except EmptySplitError as e:
+            if not cfg.data.skip_bad:
+                raise
+            logger.warning(
+                "%s\nTRAINING WITHOUT VALIDATION: %s (--data.skip_bad=true)\n%s", "!" * 100, e, "!" * 100
+            )
     return train, val
 
 
+def build_loaders(cfg: TrainConfig, image_size: int, rank: int = 0, processes: int = 1) -> Loaders:
+    """The FHO datasets and their loaders: training in an order fixed by (seed, epoch) (Accelerate shards it);
+    validation in file order, process `rank` taking every `processes`-th clip -- no clip padded in twice, so
+    metrics are over the split exactly."""
+    train_set, val_set = build_datasets(cfg, image_size)
+    sampler = EpochSampler(len(train_set), cfg.seed)
+    train = DataLoader(
+        train_set,
+        batch_size=cfg.batch_size,
+        sampler=sampler,
+        num_workers=cfg.data.num_workers,
+        collate_fn=fho_collate,
+        drop_last=True,
+        generator=torch.Generator().manual_seed(cfg.seed),  # keeps DataLoader seeding off the global RNG
+        persistent_workers=False,
+        pin_memory=torch.cuda.is_available(),
+    )
+    val = None
+    if val_set is not None:
+        shard = Subset(val_set, range(rank, len(val_set), processes))
+        val = DataLoader(
+            shard, batch_size=cfg.batch_size, num_workers=cfg.data.num_workers, collate_fn=fho_collate
+        )
+    return Loaders(train_set, val_set, sampler, train, val)
+
+
 # ---------------------------------------------------------------------------------------------- checkpoints
-def _atomic_dir(final: Path) -> Path:
-    tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    return tmp
-
-
-def _commit_dir(tmp: Path, final: Path) -> None:
-    if final.exists():
-        shutil.rmtree(final)
-    os.replace(tmp, final)
-
-
 def save_checkpoint(
     out: Path,
     step: int,
@@ -249,19 +340,18 @@ def save_checkpoint(
     """Write `checkpoints/<step>/` atomically, then point `checkpoints/last` at it."""
     ckpts = out / CHECKPOINTS
     final = ckpts / f"{step:06d}"
-    tmp = _atomic_dir(final)
-    weights = {f"model.{k}": v.contiguous() for k, v in model.state_dict().items()}
-    weights |= {f"criterion.{k}": v.contiguous() for k, v in criterion.state_dict().items()}
-    save_file(weights, str(tmp / "model.safetensors"))
-    torch.save(optimizer.state_dict(), tmp / "optimizer.pt")
-    (tmp / "scheduler.json").write_text(json.dumps(scheduler.state_dict()))
-    rng = {"torch": torch.get_rng_state()}
-    if torch.cuda.is_available():
-        rng |= {f"cuda_{i}": s for i, s in enumerate(torch.cuda.get_rng_state_all())}
-    save_file(rng, str(tmp / "rng_state.safetensors"))
-    (tmp / "training_state.json").write_text(json.dumps({**state, "step": step}, indent=2))
-    (tmp / "train_config.json").write_text(json.dumps(config_to_dict(cfg), indent=2))
-    _commit_dir(tmp, final)
+    with atomic_dir(final, what="checkpoint") as tmp:
+        weights = {f"model.{k}": v.contiguous() for k, v in model.state_dict().items()}
+        weights |= {f"criterion.{k}": v.contiguous() for k, v in criterion.state_dict().items()}
+        save_file(weights, str(tmp / "model.safetensors"))
+        torch.save(optimizer.state_dict(), tmp / "optimizer.pt")
+        (tmp / "scheduler.json").write_text(json.dumps(scheduler.state_dict()))
+        rng = {"torch": torch.get_rng_state()}
+        if torch.cuda.is_available():
+            rng |= {f"cuda_{i}": s for i, s in enumerate(torch.cuda.get_rng_state_all())}
+        save_file(rng, str(tmp / "rng_state.safetensors"))
+        (tmp / "training_state.json").write_text(json.dumps({**state, "step": step}, indent=2))
+        (tmp / "train_config.json").write_text(json.dumps(config_to_dict(cfg), indent=2))
     link_tmp = ckpts / f".{LAST}.tmp"
     link_tmp.unlink(missing_ok=True)
     link_tmp.symlink_to(final.name)
@@ -269,14 +359,16 @@ def save_checkpoint(
     return final
 
 
+def _with_prefix(weights: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:
+    return {k.removeprefix(prefix): v for k, v in weights.items() if k.startswith(prefix)}
+
+
 def load_checkpoint(
     path: Path, model: TFDModel, criterion: TFDCriterion, optimizer: torch.optim.Optimizer, scheduler: Any
 ) -> dict:
     weights = load_file(str(path / "model.safetensors"))
-    model.load_state_dict({k[6:]: v for k, v in weights.items() if k.startswith("model.")}, strict=True)
-    criterion.load_state_dict(
-        {k[10:]: v for k, v in weights.items() if k.startswith("criterion.")}, strict=True
-    )
+    model.load_state_dict(_with_prefix(weights, "model."), strict=True)
+    criterion.load_state_dict(_with_prefix(weights, "criterion."), strict=True)
     optimizer.load_state_dict(torch.load(path / "optimizer.pt", weights_only=True, map_location="cpu"))
     scheduler.load_state_dict(json.loads((path / "scheduler.json").read_text()))
     rng = load_file(str(path / "rng_state.safetensors"))
@@ -290,16 +382,19 @@ def config_to_dict(cfg: TrainConfig) -> dict:
     return dataclasses.asdict(cfg)
 
 
-def check_resumable(out: Path, cfg: TrainConfig) -> Path:
+def check_output_dir(out: Path, cfg: TrainConfig) -> Path | None:
+    """The checkpoint to resume from (None for a new run); a clear error for a used directory or other settings."""
+    if not cfg.resume:
+        if out.exists() and any(out.iterdir()):
+            raise FileExistsError(
+                f"output directory {out} exists; pass --resume=true to continue it, or another --output_dir"
+            )
+        return None
     last = out / CHECKPOINTS / LAST
     if not last.exists():
         raise FileNotFoundError(f"--resume=true but {out} has no checkpoint ({last} is missing)")
     saved = json.loads((last / "train_config.json").read_text())
-    now = config_to_dict(cfg)
-    differ = [k for k in TrainConfig.RESUME_KEYS if saved.get(k) != now.get(k)]
-    if differ:
-        diff = "; ".join(f"{k}: saved {saved.get(k)!r}, now {now.get(k)!r}" for k in differ)
-        raise ValueError(f"cannot resume {out}: settings differ from the interrupted run ({diff})")
+    check_same_settings(saved, config_to_dict(cfg), TrainConfig.RESUME_KEYS, what=str(out))
     return last.resolve()
 
 
@@ -333,19 +428,73 @@ def mixed_precision(setting: str) -> str:
     return "bf16" if torch.cuda.is_bf16_supported() else "fp16"
 
 
+def make_accelerator(cfg: TrainConfig) -> Any:
+    from accelerate import Accelerator
+    from accelerate.utils import DistributedDataParallelKwargs
+
+    return Accelerator(
+        mixed_precision=mixed_precision(cfg.mixed_precision),
+        gradient_accumulation_steps=cfg.grad_accum_steps,
+        # Masked tasks skip heads, so some parameters get no gradient in a step.
+        kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)],
+        step_scheduler_with_optimizer=False,
+        cpu=not torch.cuda.is_available(),  # lets torchrun / accelerate launch run several CPU processes (gloo)
+    )
+
+
+def build_model_and_optimizer(
+    cfg: TrainConfig, accelerator: Any = None
+) -> tuple[TFDModel, TFDCriterion, torch.optim.Optimizer, torch.optim.lr_scheduler.LambdaLR]:
+    """The encoder (imported, frozen or not), the fusion model, its criterion, AdamW and the schedule.
+
+    With several processes the criterion normalises the box losses by the boxes of all processes (DETR), summed
+    through `accelerator`."""
+    encoder = load_encoder(cfg.encoder, weights=cfg.encoder_weights, image_size=cfg.data.image_size)
+    if cfg.freeze_encoder:
+        encoder.requires_grad_(False)
+    model = TFDModel(encoder, cfg.decoder)
+    processes = accelerator.num_processes if accelerator is not None else 1
+    criterion = TFDCriterion(
+        cfg.decoder,
+        reduce_sum=(lambda t: accelerator.reduce(t, reduction="sum")) if processes > 1 else None,
+        world_size=processes,
+    )
+    groups = model.parameter_groups()
+    param_groups = [
+        {"params": groups["decoder"] + list(criterion.parameters()), "lr": cfg.decoder_lr or cfg.lr}
+    ]
+    if groups["encoder"]:
+        param_groups.append({"params": groups["encoder"], "lr": cfg.encoder_lr or cfg.lr})
+    optimizer = make_adamw(param_groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(cfg))
+    return model, criterion, optimizer, scheduler
+
+
 @torch.no_grad()
-def validate(model: TFDModel, loader: DataLoader, accelerator: Any, cfg: TrainConfig) -> dict[str, float]:
-    """Perceptual metrics on the validation split (every process evaluates its shard; results are gathered)."""
+def validate(
+    model: TFDModel, loader: DataLoader, accelerator: Any, cfg: TrainConfig, skips: SkipLog
+) -> dict[str, float]:
+    """Perceptual metrics on the validation split: every process evaluates its own clips (`build_loaders`) with
+    the unwrapped model (no collective inside the loop), then the per-sample results are gathered and merged.
+    Unreadable clips (`--data.skip_bad`) are left out and counted in `skips`."""
+    from accelerate.utils import gather_object, send_to_device
+
+    model = accelerator.unwrap_model(model)
     model.eval()
     metrics = FHOMetrics(cfg.decoder.scod_classes)
     for i, batch in enumerate(loader):
         if cfg.eval_max_batches is not None and i >= cfg.eval_max_batches:
             break
-        out = model(batch["frames"], batch["keyframe"])
-        out, batch = accelerator.gather_for_metrics((out, {k: v for k, v in batch.items() if k != "clip_id"}))
+        skips.add(batch["skipped"])
+        if "frames" not in batch:
+            continue
+        out = model(*send_to_device((batch["frames"], batch["keyframe"]), accelerator.device))
         metrics.update({k: v.float().cpu() for k, v in out.items()}, batch)
     model.train()
-    return {k: float(v) for k, v in metrics.compute().items()}
+    merged = FHOMetrics(cfg.decoder.scod_classes)
+    for part in gather_object([metrics]):
+        merged.merge(part)
+    return {k: float(v) for k, v in merged.compute().items()}
 
 
 def encoder_provenance(
@@ -353,7 +502,7 @@ def encoder_provenance(
 ) -> dict:
     return {
         "method": "Task Fusion Decoder (lerobot-tfd-train)",
-        "tasks": cfg.tasks,
+        "tasks": cfg.decoder.tasks,
         "data": str(cfg.data.root),
         "train_clips": train.counts(),
         "steps": step,
@@ -369,268 +518,277 @@ def encoder_provenance(
     }
 
 
+# ---------------------------------------------------------------------------------------------- one step
+def train_step(
+    model: Any,
+    criterion: Any,
+    batch: dict,
+    optimizer: torch.optim.Optimizer,
+    accelerator: Any,
+    cfg: TrainConfig,
+    state: TrainState,
+) -> dict[str, float]:
+    """One forward/backward (an optimizer step once `grad_accum_steps` batches are in), in the shape of LeRobot's
+    `update_policy`: forward, non-finite check (on every process), backward, clip, step. Returns the loss terms.
+    """
+    with accelerator.accumulate(model):
+        outputs = model(batch["frames"], batch["keyframe"])
+        loss, terms = criterion(outputs, batch)
+        finite = accelerator.gather(torch.isfinite(loss.detach()).reshape(1).float())
+        if not bool(finite.all()):
+            raise NonFiniteLossError(
+                f"step {state.step + 1}: non-finite loss ({ {k: float(v.detach()) for k, v in terms.items()} }) on "
+                f"clips {list(batch['clip_id'])}; weights were not updated. The last good checkpoint is "
+                f"{state.last_checkpoint or 'none (no checkpoint was written yet)'}."
+            )
+        accelerator.backward(loss)
+        if accelerator.sync_gradients and cfg.grad_clip_norm > 0:
+            accelerator.clip_grad_norm_(
+                list(model.parameters()) + list(criterion.parameters()), cfg.grad_clip_norm
+            )
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+    return {"loss": float(loss.detach()), **{k: float(v.detach()) for k, v in terms.items()}}
+
+
+def every_process_has_samples(accelerator: Any, batch: dict) -> bool:
+    """Whether the batch has a readable clip on every process (a collective when there are several)."""
+    n = torch.tensor([batch["frames"].shape[0] if "frames" in batch else 0], device=accelerator.device)
+    return bool(accelerator.gather(n).min() > 0)
+
+
+class RunningLog:
+    """Loss terms averaged over the batches since the last log line, the clips per second, and the log itself
+    (history, console, wandb)."""
+
+    def __init__(self, wandb_run: Any = None, main: bool = True) -> None:
+        self.sums: dict[str, float] = defaultdict(float)
+        self.batches, self.clips, self.since = 0, 0, time.perf_counter()
+        self.wandb_run, self.main = wandb_run, main
+
+    def add(self, terms: dict[str, float], batch: dict, processes: int) -> None:
+        for k, v in terms.items():
+            self.sums[k] += v
+        self.batches += 1
+        self.clips += batch["frames"].shape[0] * processes
+
+    def log(self, state: TrainState, criterion: TFDCriterion, lr: float, bar: tqdm) -> None:
+        """One log line: the means since the last one, the sigmas, lr and speed; kept in `state.history`."""
+        now = time.perf_counter()
+        log = {k: v / max(1, self.batches) for k, v in self.sums.items()}
+        log |= {f"sigma_{k}": v for k, v in criterion.weighting.sigmas().items()}
+        log |= {"lr": lr, "clips_per_s": self.clips / max(now - self.since, 1e-9)}
+        self.sums.clear()
+        self.batches, self.clips, self.since = 0, 0, now
+        state.history.append({"step": state.step, **{k: round(v, 6) for k, v in log.items()}})
+        if self.main:
+            bar.set_postfix(loss=f"{log['loss']:.3f}")
+            logger.info("step %d %s", state.step, " ".join(f"{k}:{v:.4g}" for k, v in log.items()))
+            if self.wandb_run:
+                self.wandb_run.log(log, step=state.step)
+
+
+def _wandb(cfg: TrainConfig, out: Path, main: bool) -> Any:
+    if not (cfg.wandb.enable and main):
+        return None
+    import wandb
+
+    return wandb.init(
+        project=cfg.wandb.project,
+        entity=cfg.wandb.entity,
+        mode=cfg.wandb.mode,
+        config=config_to_dict(cfg),
+        dir=str(out),
+        resume="allow",
+    )
+
+
+def finish(
+    cfg: TrainConfig,
+    out: Path,
+    accelerator: Any,
+    model: TFDModel,
+    criterion: TFDCriterion,
+    train_set: FHODataset,
+    state: TrainState,
+    val_metrics: dict[str, float],
+    val_set: FHODataset | None,
+) -> Path:
+    """Checksums of every process's weights, the fine-tuned encoder (atomically), the summary, the push."""
+    checksum = torch.stack([p.detach().double().sum() for p in model.parameters()]).sum().reshape(1)
+    rank_checksums = accelerator.gather(checksum.to(accelerator.device)).cpu().tolist()
+    skipped = SkipLog.report(state.skips.merged(accelerator))
+    encoder_dir = out / "encoder"
+    if not accelerator.is_main_process:
+        return encoder_dir
+    for split, reasons in skipped["unreadable_clips"].items():
+        for reason, entry in reasons.items():
+            logger.warning(
+                "%s split: %d clips skipped (%s), e.g. %s", split, entry["clips"], reason, entry["ids"][:3]
+            )
+    if skipped["batches_without_readable_clips"]:
+        logger.warning("%d batches had no readable clip on some process and were skipped",
+                       skipped["batches_without_readable_clips"])  # fmt: skip
+    if len(set(rank_checksums)) > 1:  # DDP keeps every process's weights in step
+        logger.error("processes ended with different weights: checksums %s", rank_checksums)
+    sigmas = criterion.weighting.sigmas()
+    encoder = model.encoder
+    encoder.fine_tuning = encoder_provenance(cfg, train_set, state.step, sigmas, val_metrics)
+    with atomic_dir(encoder_dir, what="encoder") as tmp:
+        encoder.save_pretrained(tmp)
+    summary = {
+        "steps": state.step,
+        "sigmas": sigmas,
+        "validation": val_metrics,
+        "history": state.history,
+        "processes": accelerator.num_processes,
+        "rank_checksums": rank_checksums,
+        "train_counts": train_set.counts(),
+        "val_counts": val_set.counts() if val_set is not None else None,
+        "skipped_annotations": {
+            split: {r.file: {"unit": r.unit, "kept": r.kept, "skipped": dict(r.skipped)} for r in ds.reports}
+            for split, ds in (("train", train_set), ("val", val_set))
+            if ds is not None
+        },
+        **skipped,
+    }
+    (out / "train_summary.json").write_text(json.dumps(summary, indent=2))
+    logger.info("fine-tuned encoder saved to %s", encoder_dir)
+    if cfg.push_to_hub:
+        encoder.push_to_hub(cfg.repo_id, private=cfg.private, commit_message="TFD fine-tuned encoder")
+        logger.info("encoder pushed to %s", cfg.repo_id)
+    return encoder_dir
+
+
+def epoch_batches(accelerator: Any, loader: Any, dataset: FHODataset, state: TrainState) -> Any:
+    """The batches of epoch `state.epoch` after the `state.batch_in_epoch` already consumed, in the order and with
+    the augmentation fixed by (seed, epoch).
+
+    The epoch is set on the prepared loader explicitly: Accelerate's loader sets its sampler's epoch from its own
+    iteration counter at every `iter()`, and that counter only advances when an iteration runs to its end (the
+    loop leaves epochs with `break`) -- and `skip_first_batches` copies it. Its `set_epoch` reaches the sampler,
+    not the dataset, whose augmentation is seeded by (seed, epoch, index)."""
+    if state.batch_in_epoch:
+        loader = accelerator.skip_first_batches(loader, state.batch_in_epoch)
+    loader.set_epoch(state.epoch)
+    dataset.set_epoch(state.epoch)
+    return loader
+
+
+def checkpoint(
+    out: Path,
+    cfg: TrainConfig,
+    accelerator: Any,
+    model: Any,
+    criterion: Any,
+    optimizer: Any,
+    scheduler: Any,
+    state: TrainState,
+) -> None:
+    """Every process waits while the main one writes `checkpoints/<step>/` (`save_checkpoint`)."""
+    skipped = state.skips.merged(accelerator)
+    accelerator.wait_for_everyone()
+    if accelerator.is_main_process:
+        model, criterion = accelerator.unwrap_model(model), accelerator.unwrap_model(criterion)
+        extra = {"sigmas": criterion.weighting.sigmas(), "encoder_args": model.encoder.constructor_args()}
+        extra["skipped"] = skipped
+        state.last_checkpoint = save_checkpoint(
+            out, state.step, model, criterion, optimizer, scheduler, state.position() | extra, cfg
+        )
+    accelerator.wait_for_everyone()
+
+
 # ---------------------------------------------------------------------------------------------- the loop
 def run(cfg: TrainConfig) -> Path:
     """Train as configured; returns the directory of the saved fine-tuned encoder."""
-    from accelerate import Accelerator
-    from accelerate.utils import DistributedDataParallelKwargs
-
-    accelerator = Accelerator(
-        mixed_precision=mixed_precision(cfg.mixed_precision),
-        gradient_accumulation_steps=cfg.grad_accum_steps,
-        kwargs_handlers=[
-            DistributedDataParallelKwargs(find_unused_parameters=True)
-        ],  # masked tasks skip heads
-        step_scheduler_with_optimizer=False,
-        cpu=not torch.cuda.is_available(),  # lets torchrun / accelerate launch run several CPU processes (gloo)
-    )
+    accelerator = make_accelerator(cfg)
     main = accelerator.is_main_process
     out = Path(cfg.output_dir)
-    if out.exists() and not cfg.resume and any(out.iterdir()):
-        raise FileExistsError(
-            f"output directory {out} exists; pass --resume=true to continue it, or another --output_dir"
-        )
-    resume_from = check_resumable(out, cfg) if cfg.resume else None
+    resume_from = check_output_dir(out, cfg)
+    if main:
+        clean_stale_in(out / CHECKPOINTS)  # checkpoints half-written by processes that were killed
     torch.manual_seed(cfg.seed)
-
-    # -- model
-    encoder = load_encoder(cfg.encoder, weights=cfg.encoder_weights, image_size=cfg.data.image_size)
-    if cfg.freeze_encoder:
-        encoder.requires_grad_(False)
-    model = TFDModel(encoder, cfg.decoder)
-    criterion = TFDCriterion(cfg.decoder)
-    groups = model.parameter_groups()
-    param_groups = [
-        {"params": groups["decoder"] + list(criterion.parameters()), "lr": cfg.decoder_lr or cfg.lr}
-    ]
-    if groups["encoder"]:
-        param_groups.append({"params": groups["encoder"], "lr": cfg.encoder_lr or cfg.lr})
-    optimizer = make_adamw(param_groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(cfg))
-
-    # -- data
-    train_set, val_set = build_datasets(cfg, encoder.image_size)
-    sampler = EpochSampler(len(train_set), cfg.seed)
-    loader_gen = torch.Generator().manual_seed(cfg.seed)  # keeps DataLoader seeding off the global RNG
-    train_loader = DataLoader(
-        train_set,
-        batch_size=cfg.batch_size,
-        sampler=sampler,
-        num_workers=cfg.data.num_workers,
-        collate_fn=fho_collate,
-        drop_last=True,
-        generator=loader_gen,
-        persistent_workers=False,
-        pin_memory=torch.cuda.is_available(),
-    )
+    model, criterion, optimizer, scheduler = build_model_and_optimizer(cfg, accelerator)
+    data = build_loaders(cfg, model.encoder.image_size, accelerator.process_index, accelerator.num_processes)
+    model, criterion, optimizer, train_loader = accelerator.prepare(model, criterion, optimizer, data.train)
     val_loader = (
-        DataLoader(
-            val_set,
-            batch_size=cfg.batch_size,
-            shuffle=False,
-            num_workers=cfg.data.num_workers,
-            collate_fn=fho_collate,
-        )
-        if val_set is not None
-        else None
-    )
-    model, criterion, optimizer, train_loader = accelerator.prepare(model, criterion, optimizer, train_loader)
+        data.val
+    )  # sharded by build_loaders, not by Accelerate (which pads shards with repeated clips)
     batches_per_epoch = len(train_loader)  # per process, after sharding
     if batches_per_epoch < cfg.grad_accum_steps:
         raise ValueError(
-            f"{cfg.data.root}: {len(train_set)} training clips give {batches_per_epoch} batches of {cfg.batch_size} per "
-            f"process and epoch, fewer than grad_accum_steps={cfg.grad_accum_steps}; lower --batch_size"
+            f"{cfg.data.root}: {len(data.train_set)} training clips give {batches_per_epoch} batches of "
+            f"{cfg.batch_size} per process and epoch, fewer than grad_accum_steps={cfg.grad_accum_steps}; lower "
+            "--batch_size"
         )
-    if val_loader is not None:
-        val_loader = accelerator.prepare(val_loader)
-    unwrapped = accelerator.unwrap_model(model)
-    unwrapped_criterion = accelerator.unwrap_model(criterion)
-
-    step, epoch, batch_in_epoch = 0, 0, 0
-    history: list[dict] = []
+    unwrapped, unwrapped_criterion = accelerator.unwrap_model(model), accelerator.unwrap_model(criterion)
+    state = TrainState()
     if resume_from is not None:
-        state = load_checkpoint(resume_from, unwrapped, unwrapped_criterion, optimizer, scheduler)
-        step, epoch, batch_in_epoch, history = (
-            state["step"],
-            state["epoch"],
-            state["batch_in_epoch"],
-            state["history"],
+        saved = load_checkpoint(resume_from, unwrapped, unwrapped_criterion, optimizer, scheduler)
+        state.restore(saved, resume_from)
+        logger.info(
+            "resumed %s at step %d (epoch %d, batch %d)",
+            resume_from,
+            state.step,
+            state.epoch,
+            state.batch_in_epoch,
         )
-        logger.info("resumed %s at step %d (epoch %d, batch %d)", resume_from, step, epoch, batch_in_epoch)
     if main:
         out.mkdir(parents=True, exist_ok=True)
         (out / "train_config.json").write_text(json.dumps(config_to_dict(cfg), indent=2))
-        logger.info(
-            "training %s with TFD (%s) on %s: %s", cfg.encoder, cfg.tasks, cfg.data.root, train_set.counts()
-        )
-
-    wandb_run = None
-    if cfg.wandb.enable and main:
-        import wandb
-
-        wandb_run = wandb.init(
-            project=cfg.wandb.project,
-            entity=cfg.wandb.entity,
-            mode=cfg.wandb.mode,
-            config=config_to_dict(cfg),
-            dir=str(out),
-            resume="allow",
-        )
-
-    bar = tqdm(total=cfg.steps, initial=step, desc="TFD fine-tuning", unit="step", disable=not main)
-    running: dict[str, float] = defaultdict(float)
-    counted, t_last, clips_since, skipped_unreadable = 0, time.perf_counter(), 0, 0
-    last_ckpt = resume_from
+        logger.info("training %s with TFD (%s) on %s: %s", cfg.encoder, cfg.decoder.tasks, cfg.data.root,
+                    data.train_set.counts())  # fmt: skip
+    running = RunningLog(_wandb(cfg, out, main), main)
+    bar = tqdm(total=cfg.steps, initial=state.step, desc="TFD fine-tuning", unit="step", disable=not main)
     val_metrics: dict[str, float] = {}
     model.train()
-    while step < cfg.steps:
-        sampler.set_epoch(epoch)
-        train_set.set_epoch(epoch)
-        epoch_loader = (
-            accelerator.skip_first_batches(train_loader, batch_in_epoch) if batch_in_epoch else train_loader
-        )
-        for batch in epoch_loader:
-            batch_in_epoch += 1
-            with accelerator.accumulate(model):
-                outputs = model(batch["frames"], batch["keyframe"])
-                loss, terms = criterion(outputs, batch)
-                finite = accelerator.gather(torch.isfinite(loss.detach()).reshape(1).float())
-                if not bool(finite.all()):
-                    raise NonFiniteLossError(
-                        f"step {step + 1}: non-finite loss ({ {k: float(v.detach()) for k, v in terms.items()} }) on clips "
-                        f"{list(batch['clip_id'])}; weights were not updated. The last good checkpoint is "
-                        f"{last_ckpt or 'none (no checkpoint was written yet)'}."
-                    )
-                accelerator.backward(loss)
-                if accelerator.sync_gradients and cfg.grad_clip_norm > 0:
-                    accelerator.clip_grad_norm_(
-                        list(model.parameters()) + list(criterion.parameters()), cfg.grad_clip_norm
-                    )
-                optimizer.step()
-                optimizer.zero_grad(set_to_none=True)
-            skipped_unreadable += int(batch["meta"]["skipped_unreadable"].sum())
-            for k, v in terms.items():
-                running[k] += float(v.detach())
-            running["loss"] += float(loss.detach())
-            counted += 1
-            clips_since += batch["frames"].shape[0] * accelerator.num_processes
+    while state.step < cfg.steps:
+        for batch in epoch_batches(accelerator, train_loader, data.train_set, state):
+            state.batch_in_epoch += 1
+            state.skips.add(batch["skipped"])
+            if cfg.data.skip_bad and not every_process_has_samples(accelerator, batch):
+                state.skips.empty_batches += 1
+                continue
+            terms = train_step(model, criterion, batch, optimizer, accelerator, cfg, state)
+            running.add(terms, batch, accelerator.num_processes)
             if not accelerator.sync_gradients:
                 continue
             scheduler.step()
-            step += 1
+            state.step += 1
             bar.update(1)
-            is_log_step = step % cfg.log_freq == 0 or step == cfg.steps
+            is_log_step = state.step % cfg.log_freq == 0 or state.step == cfg.steps
             if is_log_step:
-                now = time.perf_counter()
-                log = {k: v / counted for k, v in running.items()}
-                log |= {f"sigma_{k}": v for k, v in unwrapped_criterion.weighting.sigmas().items()}
-                log |= {
-                    "lr": scheduler.get_last_lr()[0],
-                    "clips_per_s": clips_since / max(now - t_last, 1e-9),
-                }
-                history.append({"step": step, **{k: round(v, 6) for k, v in log.items()}})
+                running.log(state, unwrapped_criterion, scheduler.get_last_lr()[0], bar)
+            is_eval_step = val_loader is not None and 0 < cfg.eval_freq and state.step % cfg.eval_freq == 0
+            if is_eval_step and state.step < cfg.steps:
+                val_metrics = validate(model, val_loader, accelerator, cfg, state.skips)
+                state.history.append({"step": state.step, **{f"val_{k}": v for k, v in val_metrics.items()}})
                 if main:
-                    bar.set_postfix(loss=f"{log['loss']:.3f}")
-                    logger.info("step %d %s", step, " ".join(f"{k}:{v:.4g}" for k, v in log.items()))
-                    if wandb_run:
-                        wandb_run.log(log, step=step)
-                running.clear()
-                counted, t_last, clips_since = 0, now, 0
-            is_eval_step = (
-                val_loader is not None
-                and cfg.eval_freq > 0
-                and step % cfg.eval_freq == 0
-                and step < cfg.steps
-            )
-            if is_eval_step:
-                val_metrics = validate(model, val_loader, accelerator, cfg)
-                history.append({"step": step, **{f"val_{k}": v for k, v in val_metrics.items()}})
-                if main:
-                    logger.info("validation at step %d: %s", step, val_metrics)
-            is_saving_step = step % cfg.save_freq == 0 or step == cfg.steps
+                    logger.info("validation at step %d: %s", state.step, val_metrics)
+            is_saving_step = state.step % cfg.save_freq == 0 or state.step == cfg.steps
             if is_saving_step:
-                accelerator.wait_for_everyone()
-                if main:
-                    state = {
-                        "epoch": epoch,
-                        "batch_in_epoch": batch_in_epoch,
-                        "history": history,
-                        "sigmas": unwrapped_criterion.weighting.sigmas(),
-                        "encoder_args": unwrapped.encoder.constructor_args(),
-                    }
-                    last_ckpt = save_checkpoint(
-                        out, step, unwrapped, unwrapped_criterion, optimizer, scheduler, state, cfg
-                    )
-                accelerator.wait_for_everyone()
-            if step >= cfg.steps:
+                checkpoint(out, cfg, accelerator, model, criterion, optimizer, scheduler, state)
+            if state.step >= cfg.steps or state.batch_in_epoch >= batches_per_epoch:
                 break
-            if batch_in_epoch >= batches_per_epoch:
-                break
-        if batch_in_epoch >= batches_per_epoch:
-            epoch, batch_in_epoch = epoch + 1, 0
+        if state.batch_in_epoch >= batches_per_epoch:
+            state.epoch, state.batch_in_epoch = state.epoch + 1, 0
     bar.close()
-
     if val_loader is not None:
-        val_metrics = validate(model, val_loader, accelerator, cfg)
+        val_metrics = validate(model, val_loader, accelerator, cfg, state.skips)
         if main:
             logger.info("validation: %s", val_metrics)
-    # Every process must end with the same weights (DDP keeps them in step); record it.
-    checksum = torch.stack([p.detach().double().sum() for p in unwrapped.parameters()]).sum().reshape(1)
-    rank_checksums = accelerator.gather(checksum.to(accelerator.device)).cpu().tolist()
-    skipped_total = int(
-        accelerator.gather(torch.tensor([skipped_unreadable], device=accelerator.device)).sum()
-    )
-    if skipped_total and main:
-        logger.warning(
-            "%d training clips had unreadable frames and were replaced by the next readable one",
-            skipped_total,
-        )
-    encoder_dir = out / "encoder"
-    if main:
-        if len(set(rank_checksums)) > 1:
-            logger.error("processes ended with different weights: checksums %s", rank_checksums)
-        sigmas = unwrapped_criterion.weighting.sigmas()
-        encoder = unwrapped.encoder
-        encoder.fine_tuning = encoder_provenance(cfg, train_set, step, sigmas, val_metrics)
-        tmp = _atomic_dir(encoder_dir)
-        encoder.save_pretrained(tmp)
-        _commit_dir(tmp, encoder_dir)
-        summary = {
-            "steps": step,
-            "sigmas": sigmas,
-            "validation": val_metrics,
-            "history": history,
-            "processes": accelerator.num_processes,
-            "rank_checksums": rank_checksums,
-            "train_counts": train_set.counts(),
-            "skipped": {r.file: dict(r.skipped) for r in train_set.reports},
-            "skipped_unreadable_clips": skipped_total,
-        }
-        (out / "train_summary.json").write_text(json.dumps(summary, indent=2))
-        logger.info("fine-tuned encoder saved to %s", encoder_dir)
-        if cfg.push_to_hub:
-            encoder.push_to_hub(cfg.repo_id, private=cfg.private, commit_message="TFD fine-tuned encoder")
-            logger.info("encoder pushed to %s", cfg.repo_id)
-        if wandb_run:
-            wandb_run.finish()
+    encoder_dir = finish(cfg, out, accelerator, unwrapped, unwrapped_criterion, data.train_set, state, val_metrics,
+                         data.val_set)  # fmt: skip
+    if running.wandb_run:
+        running.wandb_run.finish()
     accelerator.wait_for_everyone()
     accelerator.end_training()
     return encoder_dir
 
 
-def _parse_and_run() -> None:
-    from lerobot.configs import parser
-
-    @parser.wrap()
-    def train(cfg: TrainConfig) -> None:
-        run(cfg)
-
-    train()
-
-
 def main() -> None:
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(asctime)s %(name)s: %(message)s")
-    _parse_and_run()
+    """`lerobot-tfd-train` entry point (also `accelerate launch -m lerobot_tfd.train ...`)."""
+    run_cli(TrainConfig, run, prog="lerobot-tfd-train")
 
 
 if __name__ == "__main__":

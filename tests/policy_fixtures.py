@@ -12,14 +12,16 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot_tfd.policies.tfd_bc import TFDBCConfig, TFDBCPolicy, make_tfd_bc_pre_post_processors
 
 
-def untrained_policy(size: int, proprio: int, action: int, **config: Any) -> tuple[TFDBCPolicy, Any, Any]:
+def untrained_policy(
+    size: int, proprio: int, action: int, camera_key: str = "observation.image", **config: Any
+) -> tuple[TFDBCPolicy, Any, Any]:
     """(policy, preprocessor, postprocessor); `config` overrides TFDBCConfig fields."""
     cfg = TFDBCConfig(
         device="cpu",
         push_to_hub=False,
         encoder_image_size=size,
         input_features={
-            "observation.image": PolicyFeature(FeatureType.VISUAL, (3, size, size)),
+            camera_key: PolicyFeature(FeatureType.VISUAL, (3, size, size)),
             "observation.state": PolicyFeature(FeatureType.STATE, (proprio,)),
         },
         output_features={"action": PolicyFeature(FeatureType.ACTION, (action,))},

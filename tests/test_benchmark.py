@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 
 from lerobot_tfd import TFDEncoder
 from lerobot_tfd import benchmark as bench
@@ -32,51 +35,145 @@ def tiny(tmp_path: Path, **kw) -> BenchmarkConfig:
         data_dir=str(tmp_path / "demos"),
         output_dir=str(tmp_path / "bench"),
         num_workers=0,
+        episode_length=40,
     )
     return BenchmarkConfig(**(args | kw))
 
 
-def test_runner_writes_table_curves_and_json_and_resumes(tmp_path, monkeypatch):
+def _weights(run_dir: Path) -> dict:
+    from safetensors.torch import load_file
+
+    return load_file(str(run_dir / "checkpoint" / "model.safetensors"))
+
+
+def test_runner_writes_table_curves_and_json_and_resumes_exactly(tmp_path, monkeypatch):
     import lerobot.scripts.lerobot_eval as lerobot_eval
 
+    monkeypatch.setattr(bench, "EVAL_CHUNK", 1)  # one episode per saved chunk
     real_eval = lerobot_eval.eval_policy_all
-    calls = {"n": 0}
+    calls = {"n": 0, "kill_at": 5, "seeds": []}
 
     def interrupted(*args, **kwargs):
         calls["n"] += 1
-        if calls["n"] == 3:  # the first evaluation of the second encoder
+        calls["seeds"].append(kwargs["start_seed"])
+        if calls["n"] == calls["kill_at"]:
             raise KeyboardInterrupt("simulated kill")
         return real_eval(*args, **kwargs)
 
     monkeypatch.setattr(lerobot_eval, "eval_policy_all", interrupted)
+    cfg = dict(eval=EvalBudget(n_episodes=1, final_n_episodes=3))
+    # evaluations: base step 2 (1 call), step 4 (3 calls); tfd step 2 = call 5: killed after the first stretch
     with pytest.raises(KeyboardInterrupt):
-        run_benchmark(tiny(tmp_path))
+        run_benchmark(tiny(tmp_path, **cfg))
     first_run = tmp_path / "bench" / "runs" / "base" / "drawer-open-v3" / "top" / "seed0"
     assert json.loads((first_run / "state.json").read_text())["done"]
     monkeypatch.setattr(lerobot_eval, "eval_policy_all", real_eval)
     with pytest.raises(FileExistsError, match="--resume=true"):
-        run_benchmark(tiny(tmp_path))
-    with pytest.raises(ValueError, match="steps was 4, now 6"):
-        run_benchmark(tiny(tmp_path, steps=6, resume=True))
-    results = run_benchmark(tiny(tmp_path, resume=True))
+        run_benchmark(tiny(tmp_path, **cfg))
+    with pytest.raises(ValueError, match="steps: saved 4, now 6"):
+        run_benchmark(tiny(tmp_path, steps=6, resume=True, **cfg))
+    # resumed, and killed again in the middle of tfd's final evaluation (its second episode)
+    monkeypatch.setattr(lerobot_eval, "eval_policy_all", interrupted)
+    calls.update(n=0, kill_at=3, seeds=[])
+    with pytest.raises(KeyboardInterrupt):
+        run_benchmark(tiny(tmp_path, resume=True, **cfg))
+    assert calls["seeds"] == [
+        100_000,
+        100_000,
+        100_001,
+    ]  # the cut-short step-2 evaluation, then the final one
+    calls.update(n=0, kill_at=-1, seeds=[])
+    results = run_benchmark(tiny(tmp_path, resume=True, **cfg))
+    assert calls["seeds"] == [100_001, 100_002]  # only the episodes the kill left out
 
     out = tmp_path / "bench"
     runs = results["runs"]
-    assert [(r["label"], [e["step"] for e in r["evals"]]) for r in runs] == [
-        ("base", [2, 4]),
-        ("tfd", [2, 4]),
+    assert [(r["label"], [(e["step"], e["n_episodes"], e["seeds"]) for e in r["evals"]]) for r in runs] == [
+        ("base", [(2, 1, [100_000]), (4, 3, [100_000, 100_001, 100_002])]),
+        ("tfd", [(2, 1, [100_000]), (4, 3, [100_000, 100_001, 100_002])]),
     ]
+    # an uninterrupted benchmark gives the same weights and the same per-episode outcomes
+    clean = run_benchmark(tiny(tmp_path, output_dir=str(tmp_path / "clean"), **cfg))
+    for r, c in zip(runs, clean["runs"], strict=True):
+        assert [e["successes"] for e in r["evals"]] == [e["successes"] for e in c["evals"]]
+    for label in ("base", "tfd"):
+        a = _weights(out / "runs" / label / "drawer-open-v3" / "top" / "seed0")
+        b = _weights(tmp_path / "clean" / "runs" / label / "drawer-open-v3" / "top" / "seed0")
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), label
+
     md = (out / "results.md").read_text()
-    assert (
-        "Max over evaluations" in md
-        and "+- 95 % CI over seeds" in md
-        and "| base |" in md
-        and "| tfd |" in md
-    )
+    assert "Max over evaluations" in md and "+- 95 % CI over seeds" in md and "| base |" in md
+    assert "**Paired difference against base**" in md and "| tfd | " in md and "power:" in md
     assert (out / "curves_metaworld.png").stat().st_size > 5000
     saved = json.loads((out / "results.json").read_text())
     assert set(saved["table"]) == {"base", "tfd"} and "average" in saved["table"]["tfd"]
-    assert len(list((tmp_path / "demos").iterdir())) == 1  # demos recorded once, shared by both encoders
+    pair = saved["paired"]["tfd"]["all"]
+    assert pair["episodes"] == 3 and pair["seeds"] == 1 and pair["method"] == "paired bootstrap over episodes"
+    assert set(saved["paired"]["tfd"]) == {"drawer-open-v3", "all", "power"}
+    # demos recorded once, shared by both encoders; the saved encoder's embeddings made once (lerobot-tfd-embed),
+    # the random-init base trained from the images
+    kept = sorted(p.name for p in (tmp_path / "demos").iterdir())
+    assert len(kept) == 2 and kept[1].startswith(kept[0] + "_emb_"), kept
+
+
+@pytest.mark.lerobot_compat
+def test_policies_on_the_same_seeds_see_the_same_start_states(tmp_path, monkeypatch):
+    """The benchmark's evaluation resets every policy's envs on the same seeds: the first observation of each
+    episode is the same for both policies (and differs between seeds)."""
+    from lerobot_tfd.envs.suites import TFDMetaworldEnv
+
+    first: dict[str, list] = {}
+    real_reset = TFDMetaworldEnv.reset
+
+    def spy(self, seed=None, options=None):
+        obs, info = real_reset(self, seed=seed, options=options)
+        first.setdefault(current["label"], []).append((seed, obs["agent_pos"].copy(), obs["pixels"].copy()))
+        return obs, info
+
+    monkeypatch.setattr(TFDMetaworldEnv, "reset", spy)
+    current = {}
+    cfg = tiny(tmp_path, eval=EvalBudget(n_episodes=2, batch_size=2), steps=1, eval_every=1)
+    env_cfg, envs = bench.make_eval_envs(cfg, "drawer-open-v3", "top")
+    for encoder, label in zip(cfg.encoders, cfg.labels, strict=True):
+        current["label"] = label
+        run = bench.build_or_resume(cfg, encoder, _dataset(cfg), env_cfg, "cpu", tmp_path / label)
+        info = bench.evaluate(cfg, run, envs, 2, cfg.eval_seed)
+        seeds, successes = bench.episode_outcomes(info, cfg.eval_seed, 2)  # LeRobot 0.6.1 reports no seeds
+        assert seeds == [100_000, 100_001] and len(successes) == 2
+    seeded = {label: [(s, p, x) for s, p, x in obs if s is not None] for label, obs in first.items()}
+    assert [s for s, _, _ in seeded["base"]] == [s for s, _, _ in seeded["tfd"]] == [100_000, 100_001]
+    for (_, pa, xa), (_, pb, xb) in zip(seeded["base"], seeded["tfd"], strict=True):
+        assert np.array_equal(pa, pb) and np.array_equal(xa, xb)
+    assert not np.array_equal(seeded["base"][0][2], seeded["base"][1][2])  # another seed, another start state
+
+
+def _dataset(cfg: BenchmarkConfig):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    repo_id, root = bench.demo_dataset(cfg, "drawer-open-v3", "top")
+    return LeRobotDataset(repo_id, root=root, delta_timestamps={"action": [0.0]})
+
+
+def test_in_memory_frames_batch_as_the_dataloader_does(tmp_path):
+    """The image-free fast path yields, batch for batch, what LeRobot's DataLoader yields with the same seed."""
+    from lerobot_tfd.datasets.embed import EmbedConfig, embed_dataset
+
+    cfg = tiny(tmp_path)
+    repo_id, root = bench.demo_dataset(cfg, "drawer-open-v3", "top")
+    emb = embed_dataset(EmbedConfig(repo_id=repo_id, root=str(root), encoder=str(tmp_path / "tfd_run"),
+                                    out_root=str(tmp_path / "emb"), out_repo_id="local/emb", num_workers=0))  # fmt: skip
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset("local/emb", root=emb, delta_timestamps={"action": [0.0]})
+    assert not ds.meta.camera_keys
+    fast = bench._batches(cfg, ds, bench.InMemoryFrames(ds), torch.Generator().manual_seed(7))
+    slow = bench._batches(cfg, ds, None, torch.Generator().manual_seed(7))
+    n_per_epoch = len(ds) // cfg.batch_size
+    for _ in range(n_per_epoch + 2):  # past the end of an epoch
+        a, b = next(fast), next(slow)
+        assert a.keys() == b.keys()
+        for k in a:
+            assert torch.equal(a[k], b[k]) if torch.is_tensor(a[k]) else a[k] == b[k], k
 
 
 def test_table_statistics():
@@ -95,7 +192,8 @@ def test_table_statistics():
     ]
     for r in runs:
         r["summary"] = bench.summarize(r["evals"])
-    table, _ = build_table(cfg, runs)
+    table, paired, _ = build_table(cfg, runs)
+    assert paired == {}  # one encoder: nothing to pair
     row = table["a"]["drawer-open-v3"]
     assert row["max_over_evals"] == pytest.approx((100 + 20 + 60) / 3)  # max flatters ...
     assert row["last3_mean"] == pytest.approx((140 / 3 + 20 + 20) / 3)  # ... the last-3 mean less so
@@ -111,3 +209,36 @@ def test_bad_benchmark_configs():
         BenchmarkConfig(views=["left_cap2"])
     with pytest.raises(ValueError, match=r"`suite` must be one of"):
         BenchmarkConfig(suite="libero")
+
+
+def test_table_so_far_reads_only_groups_every_encoder_finished(tmp_path):
+    """`--table_only`: a running benchmark's table from its finished runs, pairing only complete groups."""
+    cfg = BenchmarkConfig(encoders=["a", "b"], labels=["a", "b"], tasks=["drawer-open-v3"], views=["left"],
+                          seeds=[0, 1], steps=2, eval_every=1, output_dir=str(tmp_path / "bench"))  # fmt: skip
+    out = tmp_path / "bench"
+    out.mkdir()
+    (out / "benchmark_config.json").write_text(json.dumps(dataclasses.asdict(cfg)))
+    seeds = list(range(100_000, 100_010))
+    outcomes = {("a", 0): [0] * 10, ("b", 0): [1] * 6 + [0] * 4, ("a", 1): [1] * 10}  # b seed 1 not finished
+    for (label, seed), ok in outcomes.items():
+        d = out / "runs" / label / "drawer-open-v3" / "left" / f"seed{seed}"
+        d.mkdir(parents=True)
+        evals = [{"step": 1, "success": 0.0}, {"step": 2, "success": 10.0 * sum(ok), "seeds": seeds,
+                                                "successes": [bool(x) for x in ok]}]  # fmt: skip
+        (d / "state.json").write_text(json.dumps({"done": True, "evals": evals}))
+    (out / "runs" / "b" / "drawer-open-v3" / "left" / "seed1").mkdir(parents=True)  # started, not done
+
+    results = run_benchmark(BenchmarkConfig(**{**dataclasses.asdict(cfg), "table_only": True,
+                                               "eval": EvalBudget()}))  # fmt: skip
+    assert results["missing"] == ["drawer-open-v3 left seed 1"]
+    assert {(r["label"], r["seed"]) for r in results["runs"]} == {("a", 0), ("b", 0)}
+    c = results["paired"]["b"]["all"]
+    assert c["diff"] == pytest.approx(0.6) and c["seeds"] == 1
+    assert c["mcnemar"]["b_only"] == 6 and c["mcnemar"]["a_only"] == 0
+    md = (out / "results_so_far.md").read_text()
+    assert "Not finished yet (left out): drawer-open-v3 left seed 1" in md and "+60.0" in md
+    assert not (out / "results.md").exists()  # the final table is the runner's alone
+
+    with pytest.raises(ValueError, match="steps"):  # another protocol's directory is refused
+        run_benchmark(BenchmarkConfig(**{**dataclasses.asdict(cfg), "table_only": True,
+                                         "eval": EvalBudget(), "steps": 3}))  # fmt: skip

@@ -13,6 +13,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from lerobot_tfd.compat import offline_train_flags
+
 BIN = Path(sys.executable).parent
 pytestmark = pytest.mark.slow
 
@@ -57,6 +59,7 @@ def test_record_train_reload_eval(tmp_path):
             "--num_workers=0",
             "--save_freq=6",
             f"--output_dir={out_dir}",
+            *offline_train_flags(),
         ],
         tmp_path,
         900,

@@ -12,6 +12,7 @@ import sys
 from collections import namedtuple
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from lerobot_tfd.demo import STEPS, DemoConfig, DemoError, plan, run_demo
@@ -44,6 +45,17 @@ def test_tiny_demo_end_to_end(tmp_path):
         assert (s["successes"], s["episodes"]) == (sum(flags), len(flags)) == (sum(flags), 2)
         assert s["ci95"] == pytest.approx(list(wilson_ci(sum(flags), len(flags))))
         assert s["rate"] * 100 == pytest.approx(info["overall"]["pc_success"])
+    # paired: both policies on the same env seeds, the difference recomputed from the per-episode outcomes
+    ep = report["episodes"]
+    assert set(ep["base"]) == set(ep["tfd"]) and len(ep["base"]) == 2
+    assert sorted(int(k) for k in ep["base"]) == [100_000, 100_001]
+    flags = {label: [ep[label][k] for k in sorted(ep["base"])] for label in ("base", "tfd")}
+    p = report["paired"]
+    assert p["diff"] == pytest.approx(np.mean(flags["tfd"]) - np.mean(flags["base"]))
+    assert p["episodes"] == 2 and p["seeds"] == 1
+    assert p["mcnemar"]["b_only"] == sum(
+        t and not b for b, t in zip(flags["base"], flags["tfd"], strict=True)
+    )
     # perception: the fine-tuning's own validation
     val = json.loads((out / "finetune" / "train_summary.json").read_text())["validation"]
     assert report["perception"]["oscc_accuracy"] == val["oscc_accuracy"]
@@ -57,6 +69,9 @@ def test_tiny_demo_end_to_end(tmp_path):
         assert a["silhouette"] == e["separability"]["silhouette"]
 
     md = (out / "report.md").read_text()
+    lo, hi = p["ci95"]
+    assert f"**{100 * p['diff']:+.1f} points, 95 % interval [{100 * lo:+.1f}, {100 * hi:+.1f}]**" in md
+    assert p["sentence"] in md and "small-sample check" in md
     for label in ("base", "tfd"):
         s = report["success"][label]
         assert f"| tfd_bc on {label} | {s['successes']} / {s['episodes']} | {s['rate']:.3f} |" in md
@@ -68,7 +83,15 @@ def test_tiny_demo_end_to_end(tmp_path):
     inlined = re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', html)
     assert len(inlined) == len(images)
     assert all(base64.b64decode(b)[:8] == b"\x89PNG\r\n\x1a\n" for b in inlined)
-    assert "lerobot-tfd-train --encoder=r3m-resnet18" in md and "accelerate launch" in md
+    assert "lerobot-tfd-train --encoder=imagenet-efficientnet-lite0" in md and "accelerate launch" in md
+    # which weights each policy's encoder started from: the ImageNet wheel's, and those after TFD
+    base, tfd = report["encoders"]["base"], report["encoders"]["tfd"]
+    assert base["backbone"] == tfd["backbone"] == "imagenet-efficientnet-lite0"
+    assert (
+        base["source_checkpoint"].endswith("efficientnet-lite0-57934424.pth") and not base["tfd_fine_tuned"]
+    )
+    assert tfd["tfd_fine_tuned"] and tfd["tfd_tasks"] == "all" and tfd["tfd_base_encoder"] == base["backbone"]
+    assert "from the weights of `efficientnet-lite0-57934424.pth`, then fine-tuned with the Task Fusion" in md
 
     # --resume with the same settings keeps every finished step and rewrites the report
     again = _demo(f"--output_dir={out}", "--budget=tiny", "--resume=true")
@@ -79,7 +102,7 @@ def test_tiny_demo_end_to_end(tmp_path):
     refused = _demo(f"--output_dir={out}", "--budget=tiny")
     assert refused.returncode != 0 and "holds a demo run already" in refused.stderr
     other = _demo(f"--output_dir={out}", "--budget=tiny", "--resume=true", "--seed=1")
-    assert other.returncode != 0 and "seed: 0 there, 1 now" in other.stderr
+    assert other.returncode != 0 and "seed: saved 0, now 1" in other.stderr
 
 
 def test_failing_step_names_its_log_and_rerun_command(tmp_path):
@@ -89,7 +112,7 @@ def test_failing_step_names_its_log_and_rerun_command(tmp_path):
     proc = _demo(f"--output_dir={out}", "--budget=tiny", f"--fho_root={empty}", timeout=600)
     assert proc.returncode != 0
     assert "step `finetune`" in proc.stderr and f"{out / 'logs' / 'finetune.log'}" in proc.stderr
-    assert "rerun the step alone: lerobot-tfd-train --encoder=r3m-resnet18" in proc.stderr
+    assert "rerun the step alone: lerobot-tfd-train --encoder=imagenet-efficientnet-lite0" in proc.stderr
     assert "--resume=true" in proc.stderr
     assert (out / "logs" / "finetune.log").read_text().startswith("$ lerobot-tfd-train")
     assert (out / "demo.json").exists() and not (out / "steps" / "finetune.json").exists()
@@ -114,13 +137,18 @@ def test_plan_uses_the_real_clis_with_one_seed(tmp_path):
     steps = plan(DemoConfig(output_dir=str(tmp_path), budget="default", seed=7))
     assert [s.name for s in steps] == STEPS[:-1]
     programs = [Path(s.argv[0]).name for s in steps]
-    assert programs == ["lerobot-tfd-synth", "lerobot-tfd-train", "lerobot-tfd-record", "lerobot-train",
-                        "lerobot-train", "lerobot-eval", "lerobot-eval", "lerobot-tfd-analyze"]  # fmt: skip
-    for s in steps[:5] + steps[-1:]:
-        assert "--seed=7" in s.argv, s.name
-    bc_base, bc_tfd = steps[3].argv, steps[4].argv
-    diff = set(bc_base) ^ set(bc_tfd)  # same data, seed and budget: only the encoder and the output differ
-    assert diff and all("encoder" in a or "output_dir" in a for a in diff), diff
-    assert "--env.type=tfd_metaworld" in steps[5].argv and "--seed=100007" in steps[5].argv
+    assert programs == ["lerobot-tfd-synth", "lerobot-tfd-train", "lerobot-tfd-record", "lerobot-tfd-embed",
+                        "lerobot-tfd-embed", "lerobot-train", "lerobot-train", "lerobot-eval", "lerobot-eval",
+                        "lerobot-tfd-analyze"]  # fmt: skip
+    by_name = {s.name: s.argv for s in steps}
+    for name in ("synth", "finetune", "record", "bc_base", "bc_tfd", "analysis"):
+        assert "--seed=7" in by_name[name], name
+    # same demonstrations, seed and budget: only the encoder, its embedded copy and the output differ
+    diff = set(by_name["bc_base"]) ^ set(by_name["bc_tfd"])
+    assert diff and all("encoder" in a or "output_dir" in a or "_emb_" in a for a in diff), diff
+    for label in ("base", "tfd"):  # each policy trains on its own encoder's embeddings of the same demos
+        assert f"--dataset.root={tmp_path.resolve() / f'demos_emb_{label}'}" in by_name[f"bc_{label}"]
+        assert f"--root={tmp_path.resolve() / 'demos'}" in by_name[f"embed_{label}"]
+    assert "--env.type=tfd_metaworld" in by_name["eval_base"] and "--seed=100007" in by_name["eval_base"]
     with pytest.raises(ValueError, match="unknown `steps`"):
         DemoConfig(steps=["nope"])

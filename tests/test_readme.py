@@ -32,6 +32,7 @@ CONFIGS = {
     "lerobot-tfd-fanuc": "lerobot_tfd.datasets.fanuc:FanucConfig",
     "lerobot-tfd-analyze": "lerobot_tfd.analysis.run:AnalyzeConfig",
     "lerobot-tfd-demo": "lerobot_tfd.demo:DemoConfig",
+    "lerobot-tfd-embed": "lerobot_tfd.datasets.embed:EmbedConfig",
     "demo.sh": "lerobot_tfd.demo:DemoConfig",  # scripts/demo.sh passes its arguments to lerobot-tfd-demo
     "lerobot-train": "lerobot.configs.train:TrainPipelineConfig",
     "lerobot-eval": "lerobot.configs.eval:EvalPipelineConfig",

@@ -10,13 +10,11 @@ An encoder has no class logits, so the CAM explains a stated scalar of the embed
   so `c` drops out: a frame whose every cell projects negatively onto `u` gets an empty map (counted as
   uniform by the CAM-mass metric, and reported as `zero_maps`).
 
-Where the map is taken (the encoder's last spatial layer):
-
-* R3M ResNet: the output of the last block of `layer4` (`backbone.convnet.layer4[-1]`), the layer the
-  paper's Grad-CAM used; its grid is the input side / 32 (7x7 at 224, 4x4 at 112);
-* MVP ViT: the patch tokens entering the last block's attention (`backbone.vit.blocks[-1].norm1`), prefix
-  tokens dropped and the rest reshaped to the patch grid (side / 16);
-* EgoVLP TimeSformer: the same on `backbone.blocks[-1].norm1`, each frame encoded as a one-frame clip.
+Where the map is taken: the encoder's last spatial layer, as its backbone family names it
+(`Backbone.cam_layer`, in `lerobot_tfd.encoders`). For a ResNet (R3M) it is the output of the last block of
+layer4, the layer the paper's Grad-CAM used, whose grid is the input side / 32 (7x7 at 224, 4x4 at 112); for a
+ViT (MVP) or the TimeSformer (EgoVLP, each frame encoded as a one-frame clip) the patch tokens entering the
+last block's attention, prefix tokens dropped and the rest reshaped to the patch grid (side / 16).
 
 Methods: `gradcam` (Selvaraju et al.), `gradcam++` (Chattopadhay et al.) and `eigencam` (gradient-free:
 the first principal component of the activations; the target is then unused). Maps are made at the encoder's
@@ -34,6 +32,7 @@ import torch
 from torch import Tensor, nn
 
 from lerobot_tfd.analysis.sources import AnalysisInputError
+from lerobot_tfd.encoders.registry import FAMILIES
 from lerobot_tfd.encoders.tfd_encoder import TFDEncoder
 
 CAM_TARGETS = ("before_after", "norm")
@@ -94,43 +93,30 @@ class _EmbeddingModel(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         if not x.requires_grad:
             x = x.detach().requires_grad_(True)
-        return self.backbone.forward_frames(x)[0]
+        return self.backbone.encode_frames(x)[0]
 
 
-def _tokens_to_grid(grid: tuple[int, int], prefix: int) -> Callable[[Tensor], Tensor]:
-    def reshape(tokens: Tensor) -> Tensor:  # (N, prefix + h*w, D) -> (N, D, h, w)
-        patches = tokens[:, prefix:]
-        if patches.shape[1] != grid[0] * grid[1]:
-            raise AnalysisInputError(
-                f"the CAM layer gives {patches.shape[1]} patch tokens, expected {grid[0]}x{grid[1]}"
-            )
-        return patches.reshape(patches.shape[0], grid[0], grid[1], patches.shape[2]).permute(0, 3, 1, 2)
+def _as_input_error(reshape: Callable[[Tensor], Tensor]) -> Callable[[Tensor], Tensor]:
+    def checked(tokens: Tensor) -> Tensor:
+        try:
+            return reshape(tokens)
+        except ValueError as e:
+            raise AnalysisInputError(str(e)) from e
 
-    return reshape
+    return checked
 
 
 def cam_layer(encoder: TFDEncoder) -> tuple[nn.Module, Callable[[Tensor], Tensor] | None, str]:
     """The layer the maps are taken at, the reshape of its output to (N, C, h, w), and the layer's name."""
-    backbone = encoder.backbone
-    grid = encoder.grid_size
-    convnet = getattr(backbone, "convnet", None)
-    if convnet is not None and hasattr(convnet, "layer4"):
-        return convnet.layer4[-1], None, "backbone.convnet.layer4[-1]"
-    vit = getattr(backbone, "vit", None)
-    if vit is not None and hasattr(vit, "blocks"):
-        return (
-            vit.blocks[-1].norm1,
-            _tokens_to_grid(grid, vit.num_prefix_tokens),
-            "backbone.vit.blocks[-1].norm1",
-        )
-    blocks = getattr(backbone, "blocks", None)
-    if blocks is not None and len(blocks) and hasattr(blocks[-1], "norm1"):
-        return blocks[-1].norm1, _tokens_to_grid(grid, 1), "backbone.blocks[-1].norm1"
-    raise AnalysisInputError(
-        f"encoder {encoder.backbone_name!r} ({type(backbone).__name__}) has no spatial map for Grad-CAM: expected "
-        "a ResNet's `backbone.convnet.layer4` (R3M), a ViT's `backbone.vit.blocks[-1].norm1` (MVP) or a "
-        "TimeSformer's `backbone.blocks[-1].norm1` (EgoVLP)"
-    )
+    try:
+        layer, reshape, name = encoder.backbone.cam_layer(encoder.grid_size)
+    except ValueError as e:
+        expected = [f"{family.kind}'s `{family.cam_layer_name}`" for family in FAMILIES]
+        raise AnalysisInputError(
+            f"encoder {encoder.backbone_name!r}: {e}: expected {', '.join(expected[:-1])} or {expected[-1]} "
+            "(names under the encoder's `backbone`)"
+        ) from e
+    return layer, None if reshape is None else _as_input_error(reshape), f"backbone.{name}"
 
 
 # ------------------------------------------------------------------------------------------- geometry

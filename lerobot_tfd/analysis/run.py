@@ -35,6 +35,7 @@ from lerobot_tfd.analysis.sources import (
     simulated_episodes,
     spread,
 )
+from lerobot_tfd.cli import run_cli
 
 logger = logging.getLogger("lerobot_tfd.analysis")
 
@@ -234,6 +235,33 @@ def metrics_table(result: dict) -> str:
     return "\n".join(lines + notes) + "\n"
 
 
+@dataclass
+class CamRows:
+    """The frames that get a CAM: the grid's `scenes`, and the after-state-change frames with boxes (`mass`, the
+    CAM mass); `cam` is their union (empty without the `gradcam` analysis)."""
+
+    scenes: np.ndarray
+    mass: np.ndarray
+    cam: np.ndarray
+
+    @classmethod
+    def of(cls, cfg: AnalyzeConfig, frames: AnalysisFrames) -> "CamRows":
+        none = np.zeros(0, dtype=int)
+        want_cam = "gradcam" in cfg.analyses
+        scenes = scene_rows(frames, cfg.cam.scenes) if want_cam else none
+        mass = np.array([i for i in np.flatnonzero(frames.after) if frames.boxes[i]], dtype=int)
+        return cls(scenes, mass, np.union1d(mass, scenes).astype(int) if want_cam else none)
+
+
+@dataclass
+class Figures:
+    """What the figures and per-frame tables need, gathered encoder by encoder."""
+
+    tsne_points: dict[str, np.ndarray] = field(default_factory=dict)
+    grid_cams: dict[str, list[np.ndarray]] = field(default_factory=dict)
+    mass_rows_csv: list[tuple] = field(default_factory=list)
+
+
 def run_analysis(cfg: AnalyzeConfig) -> dict:
     """Run the analysis of `cfg`; returns what `metrics.json` holds."""
     t_start = time.perf_counter()
@@ -244,20 +272,9 @@ def run_analysis(cfg: AnalyzeConfig) -> dict:
         )
     out.mkdir(parents=True, exist_ok=True)
     device = torch.device(cfg.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    frames = load_frames(cfg)
+    frames = _checked_frames(cfg)
     t_frames = time.perf_counter() - t_start
-    logger.info("frames: %s -- %s", frames.counts(), frames.source)
-    if frames.num_episodes < 2:
-        raise AnalysisInputError(
-            f"the analysis needs at least 2 episodes (the probe is cross-validated by episode); the source gave "
-            f"{frames.num_episodes}"
-        )
-    want_cam = "gradcam" in cfg.analyses
-    scenes = scene_rows(frames, cfg.cam.scenes) if want_cam else np.zeros(0, dtype=int)
-    mass_rows = np.array([i for i in np.flatnonzero(frames.after) if frames.boxes[i]], dtype=int)
-    cam_rows = np.union1d(mass_rows, scenes).astype(int) if want_cam else np.zeros(0, dtype=int)
-    height, width = frames.images.shape[1:3]
-
+    rows = CamRows.of(cfg, frames)
     result: dict = {
         "source": frames.source,
         "frames": frames.counts(),
@@ -267,85 +284,123 @@ def run_analysis(cfg: AnalyzeConfig) -> dict:
         "timings_s": {"frames": round(t_frames, 2)},
         "config": dataclasses.asdict(cfg),
     }
-    tsne_points: dict[str, np.ndarray] = {}
-    grid_cams: dict[str, list[np.ndarray]] = {}
-    mass_rows_csv = []
+    figures = Figures()
     for spec, label in zip(cfg.encoders, cfg.labels, strict=True):
-        t0 = time.perf_counter()
-        encoder = load_analysis_encoder(cfg, spec, label, device)
-        emb = cam_lib.embed_frames(encoder, frames.images)
-        t_embed = time.perf_counter() - t0
-        entry: dict = {
-            "spec": spec,
-            "backbone": encoder.backbone_name,
-            "image_size": encoder.image_size,
-            "embed_dim": int(emb.shape[1]),
-            "separability": stats.separability(
-                emb, frames.after, frames.episode, seed=cfg.seed, n_boot=cfg.n_boot
-            ),
-        }
+        entry, layer = analyse_encoder(cfg, spec, label, device, frames, rows, figures)
         result["probe_folds"] = entry["separability"]["probe_folds"]
-        timings = {"load_and_embed": round(t_embed, 2)}
-        if "tsne" in cfg.analyses:
-            t1 = time.perf_counter()
-            tsne_points[label] = tsne_2d(emb, cfg.tsne_perplexity, cfg.seed)
-            timings["tsne"] = round(time.perf_counter() - t1, 2)
-        if want_cam and len(cam_rows):
-            t1 = time.perf_counter()
-            direction = (
-                cam_lib.before_after_direction(emb, frames.after)
-                if cfg.cam.target == "before_after"
-                else None
-            )
-            cams = cam_lib.compute_cams(
-                encoder,
-                frames.images[cam_rows],
-                cfg.cam.method,
-                cfg.cam.target,
-                direction,
-                cfg.cam.batch_size,
-            )
-            _, _, layer_name = cam_lib.cam_layer(encoder)
-            result["cam"]["layers"][label] = (
-                f"{layer_name} ({encoder.grid_size[0]}x{encoder.grid_size[1]} grid)"
-            )
-            geometry = cam_lib.InputGeometry.of(encoder, height, width)
-            by_row = dict(zip(cam_rows.tolist(), cams, strict=True))
-            if len(mass_rows):
-                masks = np.stack([geometry.mask(frames.boxes[i]) for i in mass_rows])
-                fractions = stats.cam_mass(np.stack([by_row[i] for i in mass_rows]), masks)
-                floors = masks.mean(axis=(1, 2))
-                groups = frames.episode[mass_rows]
-                entry["cam_mass"] = {
-                    "mean": float(fractions.mean()),
-                    "ci95": list(stats.bootstrap_ci(fractions, groups, None, cfg.n_boot, cfg.seed)),
-                    "floor": float(floors.mean()),
-                    "frames": int(len(mass_rows)),
-                    "zero_maps": int(sum(float(by_row[i].sum()) == 0.0 for i in mass_rows)),
-                }
-                mass_rows_csv += [
-                    (
-                        label,
-                        frames.episode_names[frames.episode[i]],
-                        int(frames.frame_index[i]),
-                        float(f),
-                        float(fl),
-                    )
-                    for i, f, fl in zip(mass_rows, fractions, floors, strict=True)
-                ]
-            else:
-                entry["cam_mass"] = None
-                entry["cam_mass_note"] = "the source has no boxes for after-state-change frames"
-            grid_cams[label] = [geometry.to_original(by_row[i]) for i in scenes]
-            timings["cam"] = round(time.perf_counter() - t1, 2)
-        entry["timings_s"] = timings
+        if layer is not None:
+            result["cam"]["layers"][label] = layer
         result["encoders"][label] = entry
-        del encoder
-
-    _write_outputs(cfg, out, frames, result, tsne_points, grid_cams, scenes, mass_rows_csv)
+    _write_outputs(cfg, out, frames, result, figures, rows.scenes)
     result["timings_s"]["total"] = round(time.perf_counter() - t_start, 2)
     (out / "metrics.json").write_text(json.dumps(result, indent=2))
     return result
+
+
+def _checked_frames(cfg: AnalyzeConfig) -> AnalysisFrames:
+    """The source's frames, of at least 2 episodes (the probe is cross-validated by episode)."""
+    frames = load_frames(cfg)
+    logger.info("frames: %s -- %s", frames.counts(), frames.source)
+    if frames.num_episodes < 2:
+        raise AnalysisInputError(
+            f"the analysis needs at least 2 episodes (the probe is cross-validated by episode); the source gave "
+            f"{frames.num_episodes}"
+        )
+    return frames
+
+
+def analyse_encoder(
+    cfg: AnalyzeConfig,
+    spec: str,
+    label: str,
+    device: torch.device,
+    frames: AnalysisFrames,
+    rows: CamRows,
+    figures: Figures,
+) -> tuple[dict, str | None]:
+    """One encoder's `metrics.json` entry (embedding, separability, CAM mass, timings) and its CAM layer (None
+    without CAMs); its t-SNE points and grid maps go to `figures`."""
+    t0 = time.perf_counter()
+    encoder = load_analysis_encoder(cfg, spec, label, device)
+    emb = cam_lib.embed_frames(encoder, frames.images)
+    timings = {"load_and_embed": round(time.perf_counter() - t0, 2)}
+    entry: dict = {
+        "spec": spec,
+        "backbone": encoder.backbone_name,
+        "image_size": encoder.image_size,
+        "embed_dim": int(emb.shape[1]),
+        "separability": stats.separability(
+            emb, frames.after, frames.episode, seed=cfg.seed, n_boot=cfg.n_boot
+        ),
+    }
+    if "tsne" in cfg.analyses:
+        t1 = time.perf_counter()
+        figures.tsne_points[label] = tsne_2d(emb, cfg.tsne_perplexity, cfg.seed)
+        timings["tsne"] = round(time.perf_counter() - t1, 2)
+    layer = None
+    if "gradcam" in cfg.analyses and len(rows.cam):
+        t1 = time.perf_counter()
+        layer = _encoder_cams(cfg, encoder, emb, label, frames, rows, entry, figures)
+        timings["cam"] = round(time.perf_counter() - t1, 2)
+    entry["timings_s"] = timings
+    return entry, layer
+
+
+def _encoder_cams(
+    cfg: AnalyzeConfig,
+    encoder: torch.nn.Module,
+    emb: np.ndarray,
+    label: str,
+    frames: AnalysisFrames,
+    rows: CamRows,
+    entry: dict,
+    figures: Figures,
+) -> str:
+    """The CAMs of `rows.cam`: the CAM mass into `entry`, the grid's maps into `figures`; returns the layer."""
+    direction = (
+        cam_lib.before_after_direction(emb, frames.after) if cfg.cam.target == "before_after" else None
+    )
+    cams = cam_lib.compute_cams(
+        encoder, frames.images[rows.cam], cfg.cam.method, cfg.cam.target, direction, cfg.cam.batch_size
+    )
+    _, _, layer_name = cam_lib.cam_layer(encoder)
+    geometry = cam_lib.InputGeometry.of(encoder, *frames.images.shape[1:3])
+    by_row = dict(zip(rows.cam.tolist(), cams, strict=True))
+    if len(rows.mass):
+        entry["cam_mass"] = _cam_mass(cfg, label, frames, rows.mass, by_row, geometry, figures)
+    else:
+        entry["cam_mass"] = None
+        entry["cam_mass_note"] = "the source has no boxes for after-state-change frames"
+    figures.grid_cams[label] = [geometry.to_original(by_row[i]) for i in rows.scenes]
+    return f"{layer_name} ({encoder.grid_size[0]}x{encoder.grid_size[1]} grid)"
+
+
+def _cam_mass(
+    cfg: AnalyzeConfig,
+    label: str,
+    frames: AnalysisFrames,
+    mass_rows: np.ndarray,
+    by_row: dict[int, np.ndarray],
+    geometry: cam_lib.InputGeometry,
+    figures: Figures,
+) -> dict:
+    """Share of CAM energy inside the boxes over `mass_rows`, with its bootstrap interval over episodes and the
+    uniform floor; the per-frame values go to `figures.mass_rows_csv`."""
+    masks = np.stack([geometry.mask(frames.boxes[i]) for i in mass_rows])
+    fractions = stats.cam_mass(np.stack([by_row[i] for i in mass_rows]), masks)
+    floors = masks.mean(axis=(1, 2))
+    groups = frames.episode[mass_rows]
+    figures.mass_rows_csv += [
+        (label, frames.episode_names[frames.episode[i]], int(frames.frame_index[i]), float(f), float(fl))
+        for i, f, fl in zip(mass_rows, fractions, floors, strict=True)
+    ]
+    return {
+        "mean": float(fractions.mean()),
+        "ci95": list(stats.bootstrap_ci(fractions, groups, None, cfg.n_boot, cfg.seed)),
+        "floor": float(floors.mean()),
+        "frames": int(len(mass_rows)),
+        "zero_maps": int(sum(float(by_row[i].sum()) == 0.0 for i in mass_rows)),
+    }
 
 
 def tsne_2d(embeddings: np.ndarray, perplexity: float, seed: int) -> np.ndarray:
@@ -359,103 +414,107 @@ def tsne_2d(embeddings: np.ndarray, perplexity: float, seed: int) -> np.ndarray:
 
 
 def _write_outputs(
-    cfg: AnalyzeConfig,
-    out: Path,
-    frames: AnalysisFrames,
-    result: dict,
-    tsne_points: dict[str, np.ndarray],
-    grid_cams: dict[str, list[np.ndarray]],
-    scenes: np.ndarray,
-    mass_rows_csv: list[tuple],
+    cfg: AnalyzeConfig, out: Path, frames: AnalysisFrames, result: dict, figures: Figures, scenes: np.ndarray
 ) -> None:
+    """The figures, the per-frame tables and `metrics.md`; `result["files"]` names what was written."""
     files = {}
-    if tsne_points:
-        notes = {
-            label: "probe {:.2f}, silhouette {:.2f}".format(
-                result["encoders"][label]["separability"]["probe_balanced_accuracy"],
-                result["encoders"][label]["separability"]["silhouette"],
-            )
-            for label in tsne_points
-        }
-        plots.tsne_panels(
-            out / "tsne.png",
-            tsne_points,
-            frames.after,
-            f"t-SNE of per-frame embeddings, {len(frames)} frames of {frames.num_episodes} episodes",
-            notes,
-        )
-        with open(out / "tsne_points.csv", "w", newline="") as f:
-            writer = csv.writer(f)
-            writer.writerow(["encoder", "episode", "frame_index", "after_state_change", "x", "y"])
-            for label, xy in tsne_points.items():
-                for i in range(len(frames)):
-                    writer.writerow(
-                        [
-                            label,
-                            frames.episode_names[frames.episode[i]],
-                            int(frames.frame_index[i]),
-                            int(frames.after[i]),
-                            f"{xy[i, 0]:.5f}",
-                            f"{xy[i, 1]:.5f}",
-                        ]
-                    )
+    if figures.tsne_points:
+        _write_tsne(out, frames, result, figures.tsne_points)
         files.update(tsne="tsne.png", tsne_points="tsne_points.csv")
-    if grid_cams and len(scenes):
-        notes = {}
-        for label, entry in result["encoders"].items():
-            mass = entry.get("cam_mass")
-            notes[label] = f"CAM mass {mass['mean']:.2f} (floor {mass['floor']:.2f})" if mass else ""
-        plots.gradcam_grid(
-            out / "gradcam.png",
-            [frames.images[i] for i in scenes],
-            [frames.boxes[i] for i in scenes],
-            [
-                f"{frames.episode_names[frames.episode[i]]}\nframe {frames.frame_index[i]} (after)"
-                for i in scenes
-            ],
-            grid_cams,
-            notes,
-            f"{cfg.cam.method} of the embedding's `{cfg.cam.target}` scalar at each encoder's last spatial layer",
-            "Scenes: per episode (spread evenly), the after-state-change frame nearest the middle of the after part. "
-            "Maps scaled to [0, 1] per frame; CAM mass = share of the map inside the dashed boxes, over all "
-            "after-state-change frames.",
-        )
+    if figures.grid_cams and len(scenes):
+        _write_gradcam(cfg, out, frames, result, figures.grid_cams, scenes)
         files["gradcam"] = "gradcam.png"
-    if mass_rows_csv:
+    if figures.mass_rows_csv:
         with open(out / "cam_mass_frames.csv", "w", newline="") as f:
             writer = csv.writer(f)
             writer.writerow(["encoder", "episode", "frame_index", "cam_mass", "uniform_floor"])
-            writer.writerows([(a, b, c, f"{d:.5f}", f"{e:.5f}") for a, b, c, d, e in mass_rows_csv])
+            writer.writerows([(a, b, c, f"{d:.5f}", f"{e:.5f}") for a, b, c, d, e in figures.mass_rows_csv])
         files["cam_mass_frames"] = "cam_mass_frames.csv"
     (out / "metrics.md").write_text(metrics_table(result))
     files.update(metrics="metrics.json", table="metrics.md")
     result["files"] = files
 
 
-def _parse_and_run() -> None:
-    from lerobot.configs import parser
-
-    # `lerobot-tfd-analyze gradcam ...` / `tsne ...`: a leading analysis name picks it alone.
-    if len(sys.argv) > 1 and sys.argv[1] in ANALYSES:
-        sys.argv = [sys.argv[0], f"--analyses=[{sys.argv[1]}]", *sys.argv[2:]]
-
-    @parser.wrap()
-    def analyze(cfg: AnalyzeConfig) -> None:
-        result = run_analysis(cfg)
-        print((Path(cfg.output_dir) / "metrics.md").read_text())
-        print(
-            f"took {result['timings_s']['total']} s; files in {cfg.output_dir}: {sorted(result['files'].values())}"
+def _write_tsne(out: Path, frames: AnalysisFrames, result: dict, tsne_points: dict[str, np.ndarray]) -> None:
+    """`tsne.png` (one panel per encoder) and its points, `tsne_points.csv`."""
+    notes = {
+        label: "probe {:.2f}, silhouette {:.2f}".format(
+            result["encoders"][label]["separability"]["probe_balanced_accuracy"],
+            result["encoders"][label]["separability"]["silhouette"],
         )
+        for label in tsne_points
+    }
+    plots.tsne_panels(
+        out / "tsne.png",
+        tsne_points,
+        frames.after,
+        f"t-SNE of per-frame embeddings, {len(frames)} frames of {frames.num_episodes} episodes",
+        notes,
+    )
+    with open(out / "tsne_points.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["encoder", "episode", "frame_index", "after_state_change", "x", "y"])
+        for label, xy in tsne_points.items():
+            for i in range(len(frames)):
+                writer.writerow(
+                    [
+                        label,
+                        frames.episode_names[frames.episode[i]],
+                        int(frames.frame_index[i]),
+                        int(frames.after[i]),
+                        f"{xy[i, 0]:.5f}",
+                        f"{xy[i, 1]:.5f}",
+                    ]
+                )
 
-    analyze()
+
+def _write_gradcam(
+    cfg: AnalyzeConfig,
+    out: Path,
+    frames: AnalysisFrames,
+    result: dict,
+    grid_cams: dict[str, list[np.ndarray]],
+    scenes: np.ndarray,
+) -> None:
+    """`gradcam.png`: the scenes' frames and each encoder's maps, its CAM mass in the notes."""
+    notes = {}
+    for label, entry in result["encoders"].items():
+        mass = entry.get("cam_mass")
+        notes[label] = f"CAM mass {mass['mean']:.2f} (floor {mass['floor']:.2f})" if mass else ""
+    plots.gradcam_grid(
+        out / "gradcam.png",
+        [frames.images[i] for i in scenes],
+        [frames.boxes[i] for i in scenes],
+        [f"{frames.episode_names[frames.episode[i]]}\nframe {frames.frame_index[i]} (after)" for i in scenes],
+        grid_cams,
+        notes,
+        f"{cfg.cam.method} of the embedding's `{cfg.cam.target}` scalar at each encoder's last spatial layer",
+        "Scenes: per episode (spread evenly), the after-state-change frame nearest the middle of the after part. "
+        "Maps scaled to [0, 1] per frame; CAM mass = share of the map inside the dashed boxes, over all "
+        "after-state-change frames.",
+    )
+
+
+def _analyze_and_print(cfg: AnalyzeConfig) -> None:
+    result = run_analysis(cfg)
+    print((Path(cfg.output_dir) / "metrics.md").read_text())
+    print(
+        f"took {result['timings_s']['total']} s; files in {cfg.output_dir}: {sorted(result['files'].values())}"
+    )
 
 
 def main() -> None:
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(asctime)s %(name)s: %(message)s")
-    try:
-        _parse_and_run()
-    except (AnalysisInputError, FileExistsError) as exc:
-        sys.exit(f"lerobot-tfd-analyze: {exc}")
+    """`lerobot-tfd-analyze` entry point; `lerobot-tfd-analyze gradcam ...` / `tsne ...` runs that analysis alone."""
+    argv = sys.argv[1:]
+    if argv and argv[0] in ANALYSES:
+        argv = [f"--analyses=[{argv[0]}]", *argv[1:]]
+    run_cli(
+        AnalyzeConfig,
+        _analyze_and_print,
+        prog="lerobot-tfd-analyze",
+        user_errors=(AnalysisInputError, FileExistsError),
+        argv=argv,
+    )
 
 
 if __name__ == "__main__":

@@ -228,7 +228,8 @@ def fho_frames(
         wanted = list(range(clip.start_frame, clip.end_frame + 1))
         if per_clip is not None:
             wanted = [wanted[i] for i in spread(len(wanted), per_clip)]
-        images.append(store.read_oscc(clip, wanted))
+        pixels, shown = store.read_oscc(clip, wanted)  # OSCC frames are read exactly: shown == wanted
+        images.append(pixels)
         names.append(clip.unique_id)
         after.append(np.array(wanted) >= clip.pnr_frame)
         frame_index.append(np.array(wanted))

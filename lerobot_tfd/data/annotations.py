@@ -25,6 +25,7 @@ import logging
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 logger = logging.getLogger(__name__)
 
@@ -48,15 +49,17 @@ class AnnotationError(ValueError):
 
 @dataclass
 class ParseReport:
-    """Clips read and clips skipped (by reason) from one annotation file."""
+    """Units read and units skipped (by reason) from one annotation file; `kept` and `skipped` count the same
+    unit, `unit` says which (an OSCC/PNR clip, or a SCOD annotation row of 3 frames)."""
 
     file: str
     kept: int = 0
     skipped: Counter = field(default_factory=Counter)
+    unit: str = "clips"
 
     def __str__(self) -> str:
         reasons = ", ".join(f"{n} {why}" for why, n in self.skipped.most_common()) or "none"
-        return f"{self.file}: {self.kept} clips kept, skipped: {reasons}"
+        return f"{self.file}: {self.kept} {self.unit} kept, skipped: {reasons}"
 
 
 @dataclass(frozen=True)
@@ -96,7 +99,7 @@ class Box:
 class SCODFrame:
     """One annotated frame (pre, pnr or post) of a SCOD clip, its boxes in pixels of (width, height)."""
 
-    clip_key: str  # "<clip_uid>:<kind>"
+    clip_key: str  # "<clip_uid>#<row>:<kind>" -- unique in its file even when two rows share a clip
     video_uid: str
     clip_uid: str
     kind: str
@@ -191,104 +194,106 @@ def read_oscc_pnr(path: str | Path, skip_bad: bool = False) -> tuple[list[OSCCCl
     return clips, report
 
 
+class Problem(NamedTuple):
+    """Why an annotation is bad: the `ParseReport` reason it is counted under, and the message naming it."""
+
+    reason: str
+    message: str
+
+
 def read_scod(path: str | Path, skip_bad: bool = False) -> tuple[list[SCODFrame], ParseReport]:
     """Every annotated frame (pre / pnr / post) of an `fho_scod_*.json`, boxes checked against the image."""
     path = Path(path)
-    report = ParseReport(str(path))
+    report = ParseReport(str(path), unit="annotation rows (pre, PNR and post frame each)")
     frames = []
     for i, row in enumerate(_load(path)):
         name = row.get("clip_uid") or row.get("clip_id") or f"#{i}" if isinstance(row, dict) else f"#{i}"
         where = f"{path}: clip {name}"
-        if not isinstance(row, dict):
-            _fail(report, skip_bad, "not an object", f"{where}: expected an object")
+        clip = (
+            scod_clip(row, where, i)
+            if isinstance(row, dict)
+            else Problem("not an object", f"{where}: expected an object")
+        )
+        if isinstance(clip, Problem):
+            _fail(report, skip_bad, *clip)
             continue
-        missing = [k for k in SCOD_REQUIRED if row.get(k) is None]
-        missing += [
-            f"{kind}.{k}"
-            for kind in SCOD_KINDS
-            if isinstance(row.get(kind), dict)
-            for k in SCOD_FRAME_REQUIRED
-            if row[kind].get(k) is None
-        ]
-        if missing:
-            _fail(report, skip_bad, "missing fields", f"{where}: missing fields {missing}")
-            continue
-        window = (int(row["pre_frame"]["frame_number"]), int(row["post_frame"]["frame_number"]))
-        parsed, bad = [], None
-        for kind in SCOD_KINDS:
-            f = row[kind]
-            w, h = int(f["width"]), int(f["height"])
-            boxes = []
-            for b in f["bbox"]:
-                bb = b.get("bbox") or {}
-                if b.get("object_type") is None or any(
-                    bb.get(k) is None for k in ("x", "y", "width", "height")
-                ):
-                    bad = (
-                        "missing fields",
-                        f"{where}: {kind} has a box without object_type or x/y/width/height",
-                    )
-                    break
-                box = Box(
-                    str(b["object_type"]),
-                    float(bb["x"]),
-                    float(bb["y"]),
-                    float(bb["width"]),
-                    float(bb["height"]),
-                )
-                if box.width <= 0 or box.height <= 0:
-                    bad = (
-                        "zero-size box",
-                        f"{where}: {kind} box {box.object_type} has zero size ({box.width}x{box.height})",
-                    )
-                    break
-                tol = 1.0  # annotators' rounding
-                if (
-                    box.x < -tol
-                    or box.y < -tol
-                    or box.x + box.width > w + tol
-                    or box.y + box.height > h + tol
-                ):
-                    bad = (
-                        "box outside image",
-                        f"{where}: {kind} box {box.object_type} {bb} lies outside the {w}x{h} image",
-                    )
-                    break
-                boxes.append(box)
-            if bad:
-                break
-            parsed.append(
-                SCODFrame(
-                    clip_key=f"{row['clip_uid']}:{kind}",
-                    video_uid=str(row["video_uid"]),
-                    clip_uid=str(row["clip_uid"]),
-                    kind=kind,
-                    frame_number=int(f["frame_number"]),
-                    clip_frame_number=int(f["clip_frame_number"])
-                    if f.get("clip_frame_number") is not None
-                    else None,
-                    width=w,
-                    height=h,
-                    boxes=tuple(boxes),
-                    window=window,
-                    clip_parent_start_frame=(
-                        int(row["clip_parent_start_frame"])
-                        if row.get("clip_parent_start_frame") is not None
-                        else None
-                    ),
-                )
-            )
-        if bad:
-            _fail(report, skip_bad, *bad)
-            continue
-        if not window[0] <= int(row["pnr_frame"]["frame_number"]) <= window[1]:
-            _fail(
-                report,
-                skip_bad,
-                "PNR outside window",
-                f"{where}: pnr_frame {row['pnr_frame']['frame_number']} lies outside pre..post {window}",
-            )
-            continue
-        frames.extend(parsed)
-    report.kept = len(frames)
+        frames.extend(clip)
+        report.kept += 1
     return frames, report
+
+
+def scod_clip(row: dict, where: str, index: int = 0) -> list[SCODFrame] | Problem:
+    """The pre, pnr and post frames of one SCOD clip (`row`, row `index` of its file), or its first problem
+    (`where` names the clip)."""
+    missing = [k for k in SCOD_REQUIRED if row.get(k) is None]
+    missing += [
+        f"{kind}.{k}"
+        for kind in SCOD_KINDS
+        if isinstance(row.get(kind), dict)
+        for k in SCOD_FRAME_REQUIRED
+        if row[kind].get(k) is None
+    ]
+    if missing:
+        return Problem("missing fields", f"{where}: missing fields {missing}")
+    window = (int(row["pre_frame"]["frame_number"]), int(row["post_frame"]["frame_number"]))
+    parsed = []
+    for kind in SCOD_KINDS:
+        f = row[kind]
+        boxes = scod_boxes(f, kind, where)
+        if isinstance(boxes, Problem):
+            return boxes
+        parsed.append(
+            SCODFrame(
+                clip_key=f"{row['clip_uid']}#{index}:{kind}",
+                video_uid=str(row["video_uid"]),
+                clip_uid=str(row["clip_uid"]),
+                kind=kind,
+                frame_number=int(f["frame_number"]),
+                clip_frame_number=_int_or_none(f.get("clip_frame_number")),
+                width=int(f["width"]),
+                height=int(f["height"]),
+                boxes=boxes,
+                window=window,
+                clip_parent_start_frame=_int_or_none(row.get("clip_parent_start_frame")),
+            )
+        )
+    pnr = row["pnr_frame"]["frame_number"]
+    if not window[0] <= int(pnr) <= window[1]:
+        return Problem("PNR outside window", f"{where}: pnr_frame {pnr} lies outside pre..post {window}")
+    return parsed
+
+
+BOX_TOLERANCE = 1.0  # pixels a box may reach past the image (annotators' rounding)
+
+
+def scod_boxes(frame: dict, kind: str, where: str) -> tuple[Box, ...] | Problem:
+    """The boxes of one annotated frame (`kind`: pre_frame, pnr_frame or post_frame), each checked to have a
+    type, a size and to lie inside the frame's width x height; or the first problem found."""
+    w, h = int(frame["width"]), int(frame["height"])
+    boxes = []
+    for b in frame["bbox"]:
+        bb = b.get("bbox") or {}
+        if b.get("object_type") is None or any(bb.get(k) is None for k in ("x", "y", "width", "height")):
+            return Problem(
+                "missing fields", f"{where}: {kind} has a box without object_type or x/y/width/height"
+            )
+        box = Box(
+            str(b["object_type"]), float(bb["x"]), float(bb["y"]), float(bb["width"]), float(bb["height"])
+        )
+        if box.width <= 0 or box.height <= 0:
+            return Problem(
+                "zero-size box",
+                f"{where}: {kind} box {box.object_type} has zero size ({box.width}x{box.height})",
+            )
+        tol = BOX_TOLERANCE
+        if box.x < -tol or box.y < -tol or box.x + box.width > w + tol or box.y + box.height > h + tol:
+            return Problem(
+                "box outside image",
+                f"{where}: {kind} box {box.object_type} {bb} lies outside the {w}x{h} image",
+            )
+        boxes.append(box)
+    return tuple(boxes)
+
+
+def _int_or_none(value: object) -> int | None:
+    return int(value) if value is not None else None

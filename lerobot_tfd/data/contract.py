@@ -21,6 +21,9 @@ dict per clip with exactly these keys (T frames, K box slots):
 plus, for the perceptual metrics, `meta`: a dict of plain numbers -- `parent_start_frame`, `parent_end_frame`,
 `parent_start_sec`, `parent_end_sec`, `pnr_frame` (-1 without state change) and `sampled_frames` (T,) int64,
 the source frame index of every sampled frame. The default `collate_fn` of PyTorch batches all of it.
+
+Boxes are validated where samples are made (`pack_boxes`) and batched (`fho_dataset.fho_collate`), both with
+`check_boxes`, whose error names the clip: the losses take valid boxes for granted.
 """
 
 from __future__ import annotations
@@ -77,10 +80,14 @@ def empty_boxes(max_boxes: int = MAX_BOXES) -> dict[str, Tensor]:
 def pack_boxes(
     boxes: Tensor, labels: Tensor, max_boxes: int = MAX_BOXES, clip_id: str = "?"
 ) -> dict[str, Tensor]:
-    """(n, 4) cxcywh boxes and (n,) labels -> the padded `boxes`, `box_labels`, `box_mask` of the contract."""
+    """(n, 4) cxcywh boxes and (n,) labels -> the padded `boxes`, `box_labels`, `box_mask` of the contract.
+
+    The boxes are validated here (`check_boxes`), where a sample is made, so the loss never sees a bad one.
+    """
     n = boxes.shape[0]
     if n > max_boxes:
         raise ValueError(f"clip {clip_id}: {n} boxes but only {max_boxes} SCOD tokens to match them to")
+    check_boxes(boxes, torch.ones(n, dtype=torch.bool), clip_id)
     out = empty_boxes(max_boxes)
     out["boxes"][:n] = boxes
     out["box_labels"][:n] = labels
@@ -117,22 +124,34 @@ def validate_sample(
             raise ValueError(f"clip {clip}: box labels {labels.tolist()} outside [0, {num_classes})")
 
 
-def check_boxes(boxes: Tensor, mask: Tensor, clip: str | list = "?") -> None:
-    """Real boxes must be normalised cxcywh inside [0, 1] with positive width and height."""
-    real = boxes[mask.bool()]
-    if real.numel() == 0:
+def check_boxes(boxes: Tensor, mask: Tensor, clip: str | list[str] = "?") -> None:
+    """Real boxes must be normalised cxcywh inside [0, 1] with positive width and height.
+
+    Args:
+        boxes: (K, 4) boxes of one sample, or (B, K, 4) of a batch.
+        mask: (K,) or (B, K), True for real boxes (padding rows are not checked).
+        clip: the sample's clip id, or the B clip ids of a batch; the error names the clips with a bad box.
+
+    Raises:
+        ValueError: `clip <id>: boxes must be normalised ...`, with up to three offending boxes.
+    """
+    mask = mask.bool()
+    if not mask.any():
         return
-    cx, cy, w, h = real.unbind(-1)
-    bad = (
+    cx, cy, w, h = boxes.unbind(-1)
+    bad = mask & (
         (w <= 0)
         | (h <= 0)
         | (cx - w / 2 < -1e-4)
         | (cy - h / 2 < -1e-4)
         | (cx + w / 2 > 1 + 1e-4)
         | (cy + h / 2 > 1 + 1e-4)
+        | ~torch.isfinite(boxes).all(-1)
     )
     if bad.any():
+        if boxes.ndim == 3 and isinstance(clip, list | tuple):
+            clip = [clip[i] for i in torch.nonzero(bad.any(-1))[:, 0].tolist()]
         raise ValueError(
             f"clip {clip}: boxes must be normalised (cx, cy, w, h) inside [0, 1] with non-zero area; got "
-            f"{real[bad][:3].tolist()}"
+            f"{boxes[bad][:3].tolist()}"
         )

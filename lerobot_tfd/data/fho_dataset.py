@@ -13,7 +13,11 @@ Sampling, after EgoVLP / the Ego4D baselines (`_sample_frames_gen_labels`):
   to the whole window on the side that would cut the PNR out; validation the whole window. The PNR label is
   the sampled frame nearest the PNR frame; the keyframe for `h_s` is that frame (middle frame for negatives).
 * SCOD frames (pre, pnr and post of every annotation, one sample each): T frames spread over pre..post, the
-  annotated frame put exactly at its nearest slot, which is the keyframe.
+  annotated frame put exactly at its nearest slot, which is the keyframe. From the baselines' JPEG folders
+  (the three annotated frames only) the other slots show the nearest annotated frame; `meta.sampled_frames`
+  always holds the frames really shown.
+* With `skip_bad`, a clip whose frames cannot be read is skipped -- left out of its batch and counted by
+  reason and split (`fho_collate`'s `skipped`) -- never replaced by another clip.
 * Augmentation at training: one random resized crop (scale 0.5-1, ratio 3/4-4/3) for all frames and one
   horizontal flip (p 0.5), with the boxes carried along by torchvision's box transforms; a box less than a
   quarter of which stays in view, or thinner than 2 px, is dropped. Validation: shorter side resized to S,
@@ -42,6 +46,11 @@ from lerobot_tfd.data.annotations import OSCCClip, ParseReport, SCODFrame, read_
 from lerobot_tfd.data.frames import FrameReadError, open_store, to_tensor
 
 logger = logging.getLogger(__name__)
+
+
+class EmptySplitError(ValueError):
+    """A split whose annotation files exist but hold no usable sample (every row bad, or no rows)."""
+
 
 MIN_WINDOW_FRACTION = 5 / 8  # EgoVLP: random clip length U(5, 8) s of the 8-s parent window
 MIN_VISIBLE = 0.25  # fraction of a box that must stay inside the crop
@@ -181,7 +190,9 @@ class FHODataset(Dataset):
             self.reports.append(report)
             self.items += [("scod", f) for f in frames]
         if not self.items:
-            raise ValueError(f"{self.root}: split {split!r} is empty ({'; '.join(map(str, self.reports))})")
+            raise EmptySplitError(
+                f"{self.root}: split {split!r} is empty ({'; '.join(map(str, self.reports))})"
+            )
         for report in self.reports:
             if report.skipped:
                 logger.warning("%s", report)
@@ -211,23 +222,22 @@ class FHODataset(Dataset):
 
     # ------------------------------------------------------------------------------------------ samples
     def __getitem__(self, index: int) -> dict:
-        tried = 0
-        while True:
-            try:
-                sample = self._load(index)
-                # With skip_bad, the clips passed over before this one (unreadable frames) travel with the sample,
-                # so a training run can count them across DataLoader workers and report them at the end.
-                sample["meta"]["skipped_unreadable"] = torch.tensor(tried)
-                return sample
-            except FrameReadError as e:
-                if not self.skip_bad:
-                    raise
-                self.read_failures["unreadable frames"] += 1
-                logger.warning("skipping: %s", e)
-                tried += 1
-                if tried >= len(self):
-                    raise FrameReadError(f"{self.root}: no clip of split {self.split!r} could be read") from e
-                index = (index + 1) % len(self)
+        """Sample `index` of the contract; with `skip_bad`, a clip whose frames cannot be read comes back as a
+        skip marker `{"skipped": {"clip_id", "split", "reason"}}` -- never replaced by another clip --
+        which `fho_collate` leaves out of the batch and hands on, so every skip is counted where it happens."""
+        try:
+            return self._load(index)
+        except FrameReadError as e:
+            if not self.skip_bad:
+                raise
+            self.read_failures[e.reason] += 1
+            logger.warning("skipping (%s split): %s", self.split, e)
+            return {"skipped": {"clip_id": self.item_id(index), "split": self.split, "reason": e.reason}}
+
+    def item_id(self, index: int) -> str:
+        """The unique id of sample `index`: the OSCC/PNR clip's `unique_id`, or the SCOD frame's `clip_key`."""
+        kind, item = self.items[index]
+        return item.unique_id if kind == "oscc" else item.clip_key
 
     def _rng(self, index: int) -> np.random.Generator:
         return np.random.default_rng([self.seed, self.epoch, index])
@@ -243,7 +253,8 @@ class FHODataset(Dataset):
         t = self.num_frames
         lo, hi = sample_window(clip, self.train, rng)
         frames = spread_frames(lo, hi, t)
-        video = to_tensor(self.store.read_oscc(clip, frames))
+        pixels, frames = self.store.read_oscc(clip, frames)
+        video = to_tensor(pixels)
         if clip.state_change:
             k = nearest_index(frames, clip.pnr_frame)
             pnr, keyframe = contract.one_hot_pnr(t, k), k
@@ -275,7 +286,8 @@ class FHODataset(Dataset):
         frames = spread_frames(frame.window[0], frame.window[1], t)
         k = nearest_index(frames, frame.frame_number)
         frames[k] = frame.frame_number
-        video = to_tensor(self.store.read_scod(frame, frames))
+        pixels, frames = self.store.read_scod(frame, frames)  # JPEG folders: nearest frames, numbers as shown
+        video = to_tensor(pixels)
         h, w = video.shape[-2:]
         sx, sy = w / frame.width, h / frame.height  # annotations are in pixels of (width, height)
         labels, xyxy = [], []
@@ -364,5 +376,18 @@ class FHODataset(Dataset):
 
 
 def fho_collate(samples: list[dict]) -> dict:
-    """PyTorch's default collate (strings become lists, `meta` a dict of batched tensors)."""
-    return torch.utils.data.default_collate(samples)
+    """PyTorch's default collate (strings become lists, `meta` a dict of batched tensors), after checking the
+    boxes of the batch (`contract.check_boxes`, naming the clips with a bad box): the data contract, not the
+    loss, keeps invalid boxes out of training. Runs in the DataLoader workers, on CPU.
+
+    Skip markers (`FHODataset` with `skip_bad`) are left out of the batch and listed in `batch["skipped"]`
+    (always present); a batch of skipped clips only has no `frames`."""
+    skipped = [s["skipped"] for s in samples if "skipped" in s]
+    kept = [s for s in samples if "skipped" not in s]
+    if not kept:
+        return {"skipped": skipped}
+    batch = torch.utils.data.default_collate(kept)
+    if "boxes" in batch and "box_mask" in batch:
+        contract.check_boxes(batch["boxes"], batch["box_mask"], list(batch.get("clip_id", ["?"] * len(kept))))
+    batch["skipped"] = skipped
+    return batch

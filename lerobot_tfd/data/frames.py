@@ -9,9 +9,11 @@
   Ego4D i3d layout, canonical frame numbers; negatives may sit in `frames_jpeg_neg/`) and
   `pre_pnr_post_frames/<video_uid>/<frame_number>.jpg` for SCOD frames (the detection baselines' layout, which
   holds only the three annotated frames: the other frames of a SCOD clip are filled with the nearest one that
-  exists).
+  exists, and the frame numbers returned say which ones were shown).
 
-Frames come back as uint8 (T, H, W, 3). A missing or unreadable file is a `FrameReadError` naming it.
+`read_oscc` / `read_scod` return the frames as uint8 (T, H, W, 3) and the frame numbers they really show. A
+missing or unreadable file is a `FrameReadError` that names the clip and the file, and says why a file that
+exists was not used; its `reason` ("missing frames", "unreadable frames") is what skip counts group by.
 """
 
 from __future__ import annotations
@@ -32,7 +34,17 @@ logger = logging.getLogger(__name__)
 
 
 class FrameReadError(RuntimeError):
-    """A clip whose frames cannot be read; the message names the clip and the file."""
+    """A clip whose frames cannot be read; the message names the clip and the file, `reason` says what kind of
+    problem it is (`missing frames` or `unreadable frames`)."""
+
+    def __init__(self, message: str, reason: str = "unreadable frames") -> None:
+        super().__init__(message)
+        self.reason = reason
+
+    def for_clip(self, clip: str) -> FrameReadError:
+        """The same error with the clip named first (once)."""
+        text = str(self)
+        return self if text.startswith(f"{clip}:") else FrameReadError(f"{clip}: {text}", self.reason)
 
 
 def video_backend() -> str:
@@ -72,7 +84,8 @@ def decode_video_frames(path: Path, indices: list[int], backend: str | None = No
         raise
     except Exception as e:  # decoder errors of every kind: corrupt, truncated, not a video
         raise FrameReadError(
-            f"{path}: cannot decode frames {wanted[:3]}...{wanted[-1:]} ({type(e).__name__}: {e})"
+            f"{path}: cannot decode frames {wanted[:3]}...{wanted[-1:]} ({type(e).__name__}: {e})",
+            "unreadable frames",
         ) from e
     return np.stack([by_index[i] for i in indices])
 
@@ -97,7 +110,7 @@ def _decode_pyav(path: Path, wanted: list[int]) -> dict[int, np.ndarray]:
                     break
     missing = sorted(targets - set(out))
     if missing:
-        raise FrameReadError(f"{path}: the video ends before frames {missing[:5]}")
+        raise FrameReadError(f"{path}: the video ends before frames {missing[:5]}", "missing frames")
     return out
 
 
@@ -110,28 +123,43 @@ class VideoStore:
         self.root = Path(root)
         self.backend = backend or video_backend()
 
-    def _locate(self, video_uid: str, clip_uid: str | None, clip_offset: int | None) -> tuple[Path, int]:
+    def _locate(
+        self, video_uid: str, clip_uid: str | None, clip_offset: int | None, offset_field: str
+    ) -> tuple[Path, int]:
         for name in (f"{video_uid}.mp4", video_uid):
             path = self.root / "full_scale" / name
             if path.is_file():
                 return path, 0
-        if clip_uid and clip_offset is not None:
+        message = f"video {video_uid} not found: looked for {self.root / 'full_scale' / (video_uid + '.mp4')}"
+        if clip_uid:
             path = self.root / "clips" / f"{clip_uid}.mp4"
-            if path.is_file():
+            if path.is_file() and clip_offset is not None:
                 return path, clip_offset
-        raise FrameReadError(
-            f"video {video_uid} not found: looked for {self.root / 'full_scale' / (video_uid + '.mp4')}"
-            + (f" and {self.root / 'clips' / (clip_uid + '.mp4')}" if clip_uid else "")
-        )
+            if path.is_file():
+                message += (
+                    f"; {path} exists but was not used: the annotation row has no `{offset_field}`, so the "
+                    "window's frames cannot be placed in the clip"
+                )
+            else:
+                message += f" and {path}"
+        raise FrameReadError(message, "missing frames")
 
-    def read_oscc(self, clip: OSCCClip, frames: list[int]) -> np.ndarray:
+    def read_oscc(self, clip: OSCCClip, frames: list[int]) -> tuple[np.ndarray, list[int]]:
         offset = None if clip.clip_start_frame is None else clip.start_frame - clip.clip_start_frame
-        path, shift = self._locate(clip.video_uid, clip.clip_uid, offset)
-        return decode_video_frames(path, [f - shift for f in frames], self.backend)
+        try:
+            path, shift = self._locate(clip.video_uid, clip.clip_uid, offset, "clip_start_frame")
+            return decode_video_frames(path, [f - shift for f in frames], self.backend), list(frames)
+        except FrameReadError as e:
+            raise e.for_clip(f"clip {clip.unique_id}") from e
 
-    def read_scod(self, frame: SCODFrame, frames: list[int]) -> np.ndarray:
-        path, shift = self._locate(frame.video_uid, frame.clip_uid, frame.clip_parent_start_frame)
-        return decode_video_frames(path, [f - shift for f in frames], self.backend)
+    def read_scod(self, frame: SCODFrame, frames: list[int]) -> tuple[np.ndarray, list[int]]:
+        try:
+            path, shift = self._locate(
+                frame.video_uid, frame.clip_uid, frame.clip_parent_start_frame, "clip_parent_start_frame"
+            )
+            return decode_video_frames(path, [f - shift for f in frames], self.backend), list(frames)
+        except FrameReadError as e:
+            raise e.for_clip(f"SCOD clip {frame.clip_key}") from e
 
     def available(self) -> bool:
         return (self.root / "full_scale").is_dir() or (self.root / "clips").is_dir()
@@ -146,36 +174,40 @@ class JpegStore:
         self.root = Path(root)
 
     @staticmethod
-    def _decode(path: Path) -> np.ndarray:
+    def _decode(path: Path, clip: str) -> np.ndarray:
         try:
             return decode_jpeg(read_file(str(path))).permute(1, 2, 0).numpy()
         except Exception as e:
-            raise FrameReadError(f"{path}: not a readable JPEG ({type(e).__name__}: {e})") from e
+            raise FrameReadError(f"{clip}: {path}: not a readable JPEG ({type(e).__name__}: {e})") from e
 
-    def read_oscc(self, clip: OSCCClip, frames: list[int]) -> np.ndarray:
+    def read_oscc(self, clip: OSCCClip, frames: list[int]) -> tuple[np.ndarray, list[int]]:
+        name = f"clip {clip.unique_id}"
         folders = [self.root / "frames_jpeg" / clip.unique_id, self.root / "frames_jpeg_neg" / clip.unique_id]
         folder = next((f for f in folders if f.is_dir()), None)
         if folder is None:
-            raise FrameReadError(f"clip {clip.unique_id}: no frame folder {folders[0]} (nor {folders[1]})")
+            raise FrameReadError(f"{name}: no frame folder {folders[0]} (nor {folders[1]})", "missing frames")
         out = []
         for f in frames:
             path = folder / f"{f}.jpeg"
             if not path.is_file():
-                raise FrameReadError(f"clip {clip.unique_id}: frame file {path} is missing")
-            out.append(self._decode(path))
-        return np.stack(out)
+                raise FrameReadError(f"{name}: frame file {path} is missing", "missing frames")
+            out.append(self._decode(path, name))
+        return np.stack(out), list(frames)
 
-    def read_scod(self, frame: SCODFrame, frames: list[int]) -> np.ndarray:
+    def read_scod(self, frame: SCODFrame, frames: list[int]) -> tuple[np.ndarray, list[int]]:
+        """The annotated frame exactly; every other slot the nearest frame the folder has (the baselines'
+        folders hold the pre / PNR / post frames only), and the frame numbers really shown."""
+        name = f"SCOD clip {frame.clip_key}"
         folder = self.root / "pre_pnr_post_frames" / frame.video_uid
         have = self._numbers(folder)
         if frame.frame_number not in have:
             raise FrameReadError(
-                f"SCOD clip {frame.clip_key}: frame file {folder / f'{frame.frame_number}.jpg'} is missing"
+                f"{name}: frame file {folder / f'{frame.frame_number}.jpg'} is missing", "missing frames"
             )
         numbers = np.array(sorted(have))
         nearest = [int(numbers[np.abs(numbers - f).argmin()]) for f in frames]
         cache: dict[int, np.ndarray] = {}
-        return np.stack([cache.setdefault(n, self._decode(have[n])) for n in nearest])
+        return np.stack([cache.setdefault(n, self._decode(have[n], name)) for n in nearest]), nearest
 
     @staticmethod
     @functools.lru_cache(maxsize=4096)

@@ -257,6 +257,18 @@ class FHOMetrics:
         self._scod_size: list[tuple[int, int]] = []
         self._seen: set[str] = set()
 
+    def merge(self, other: FHOMetrics) -> FHOMetrics:
+        """Add the samples `other` has seen (another process's shard of a split); returns self."""
+        if other.classes != self.classes:
+            raise ValueError(f"FHOMetrics: cannot merge classes {other.classes} into {self.classes}")
+        self._oscc += other._oscc
+        self._pnr += other._pnr
+        self._scod_pred += other._scod_pred
+        self._scod_target += other._scod_target
+        self._scod_size += other._scod_size
+        self._seen |= other._seen
+        return self
+
     @torch.no_grad()
     def update(self, outputs: Mapping[str, Any], batch: Mapping[str, Any]) -> None:
         if "oscc_logits" in outputs:

@@ -34,7 +34,6 @@ import hashlib
 import json
 import logging
 import multiprocessing
-import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
@@ -52,6 +51,7 @@ from lerobot_tfd.data.fho_writer import (
     write_annotations,
     write_jpeg,
 )
+from lerobot_tfd.rundir import atomic_dir
 
 logger = logging.getLogger(__name__)
 
@@ -354,14 +354,16 @@ def _work(job: RolloutJob, cfg: SynthConfig, out: str) -> dict:
 def synthesize(cfg: SynthConfig) -> Path:
     """Write the simulated FHO set; returns its root."""
     out = Path(cfg.out).expanduser()
-    if out.exists() and any(out.iterdir()):
-        if not cfg.overwrite:
-            raise FileExistsError(f"{out} exists; choose another --out or pass --overwrite=true")
-        shutil.rmtree(out)
-    tmp = out.with_name(out.name + ".partial")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
+    with atomic_dir(
+        out, overwrite=cfg.overwrite, what="--out", hint="choose another --out or pass --overwrite=true"
+    ) as tmp:
+        counts, elapsed = _synthesize_into(tmp, cfg)
+    logger.info("simulated FHO written to %s in %.0f s: %s", out, elapsed, counts)
+    return out
+
+
+def _synthesize_into(tmp: Path, cfg: SynthConfig) -> tuple[dict, float]:
+    """Every rollout, annotation file, meta.json and the preview, written into `tmp`."""
     jobs = make_jobs(cfg)
     t0 = time.perf_counter()
     results = []
@@ -426,11 +428,7 @@ def synthesize(cfg: SynthConfig) -> Path:
             )
     if discarded:
         logger.warning("%d rollouts discarded: %s", len(discarded), [r["discard"] for r in discarded][:5])
-    if out.exists():
-        shutil.rmtree(out)
-    tmp.replace(out)
-    logger.info("simulated FHO written to %s in %.0f s: %s", out, elapsed, counts)
-    return out
+    return counts, elapsed
 
 
 def write_preview(path: Path, previews: list[dict], tasks: list[str]) -> None:
@@ -455,9 +453,17 @@ def write_preview(path: Path, previews: list[dict], tasks: list[str]) -> None:
     sheet.save(path)
 
 
+def _synthesize_and_print(cfg: SynthConfig) -> None:
+    print(f"simulated FHO data written to {synthesize(cfg)}")
+
+
 def main() -> None:
     """`lerobot-tfd-synth` entry point."""
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    from lerobot_tfd.data.synth_cli import synth
+    from lerobot_tfd.cli import run_cli
 
-    synth()
+    run_cli(
+        SynthConfig,
+        _synthesize_and_print,
+        prog="lerobot-tfd-synth",
+        user_errors=(FileExistsError, NotADirectoryError),
+    )

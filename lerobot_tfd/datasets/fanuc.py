@@ -72,8 +72,11 @@ class FanucConfig:
     Args:
         src: TFDS builder directory (dataset_info.json, features.json and the .tfrecord shards).
         repo_id: dataset id, also its Hub repo when pushed.
-        root: output directory (default: LeRobot's cache, $HF_LEROBOT_HOME/<repo_id>); must not exist.
-        episodes: indices (in reading order) of the episodes to convert (default: all).
+        root: output directory (default: LeRobot's cache, $HF_LEROBOT_HOME/<repo_id>); must not exist unless
+            `overwrite`.
+        overwrite: replace an existing `root` -- atomically: the old dataset stays until the new one is complete.
+        episodes: indices (in reading order, 0 .. episodes in the source - 1) of the episodes to convert
+            (default: all); reading stops after the last one.
         video: store the cameras as video (LeRobot's default codec) instead of PNG in parquet.
         velocity_source: `auto`, `recorded` or `differenced` (see the module docstring).
         swap_rb: swap red and blue (for copies that stored BGR).
@@ -85,6 +88,7 @@ class FanucConfig:
     src: str = "berkeley_fanuc_manipulation/0.1.0"
     repo_id: str = "local/berkeley_fanuc_manipulation"
     root: str | None = None
+    overwrite: bool = False
     episodes: list[int] | None = None
     video: bool = True
     velocity_source: str = "auto"
@@ -250,34 +254,53 @@ def gripper_command(state: np.ndarray) -> np.ndarray:
     return np.append(g[1:], g[-1])
 
 
-def iter_episodes(builder: Builder, report: ConversionReport, skip_bad: bool) -> Any:
-    """Yield (global index, shard, record, decoded episode), streaming shard by shard."""
+def iter_episodes(
+    builder: Builder, report: ConversionReport, skip_bad: bool, wanted: set[int] | None = None
+) -> Any:
+    """Yield (global index, shard, record, decoded episode), streaming shard by shard; with `wanted`, only those
+    episodes are decoded, and no record after the last of them is read."""
     index = 0
+    last = max(wanted) if wanted else None
     for shard in builder.shards:
         try:
             for record, data in enumerate(read_records(shard)):
-                where = f"{shard.name} episode {record} (#{index})"
-                try:
-                    yield index, shard, record, decode_episode(parse_example(data), builder, where)
-                except FanucConversionError as e:
-                    if not skip_bad:
-                        raise
-                    report.skipped.append(
-                        {"shard": shard.name, "record": record, "index": index, "reason": str(e)}
-                    )
-                    logger.warning("skipping %s", e)
-                except Exception as e:  # a record that is not an Example at all
-                    if not skip_bad:
-                        raise FanucConversionError(f"{where}: not a readable tf.train.Example ({e})") from e
-                    report.skipped.append(
-                        {"shard": shard.name, "record": record, "index": index, "reason": str(e)}
-                    )
+                if wanted is None or index in wanted:
+                    yield from _decoded(builder, report, skip_bad, shard, record, index, data)
+                if index == last:
+                    return
                 index += 1
         except TFRecordError as e:
             if not skip_bad:
                 raise FanucConversionError(str(e)) from e
             report.skipped.append({"shard": shard.name, "record": None, "index": index, "reason": str(e)})
             logger.warning("skipping the rest of %s: %s", shard.name, e)
+
+
+def _decoded(
+    builder: Builder,
+    report: ConversionReport,
+    skip_bad: bool,
+    shard: Path,
+    record: int,
+    index: int,
+    data: bytes,
+) -> Any:
+    """(index, shard, record, episode) of one record, or nothing when it is bad and `skip_bad` (reported)."""
+    where = f"{shard.name} episode {record} (#{index})"
+    try:
+        episode = decode_episode(parse_example(data), builder, where)
+    except FanucConversionError as e:
+        if not skip_bad:
+            raise
+        report.skipped.append({"shard": shard.name, "record": record, "index": index, "reason": str(e)})
+        logger.warning("skipping %s", e)
+        return
+    except Exception as e:  # a record that is not an Example at all
+        if not skip_bad:
+            raise FanucConversionError(f"{where}: not a readable tf.train.Example ({e})") from e
+        report.skipped.append({"shard": shard.name, "record": record, "index": index, "reason": str(e)})
+        return
+    yield index, shard, record, episode
 
 
 # ---------------------------------------------------------------------------------------------- writing
@@ -320,9 +343,14 @@ def convert(cfg: FanucConfig) -> tuple[Path, ConversionReport]:
     builder = read_builder(cfg.src)
     root = Path(cfg.root).expanduser() if cfg.root else HF_LEROBOT_HOME / cfg.repo_id
     report = ConversionReport()
-    wanted = set(cfg.episodes) if cfg.episodes is not None else None
     total = sum(int(n) for s in builder.info["splits"] if s["name"] == "train" for n in s["shardLengths"])
-    with atomic_dataset_dir(root) as tmp:
+    wanted = set(cfg.episodes) if cfg.episodes is not None else None
+    outside = sorted(i for i in wanted or () if not 0 <= i < total)
+    if outside:
+        raise FanucConversionError(
+            f"--episodes {outside} are not episodes of {builder.path}: its {total} episodes are 0..{total - 1}"
+        )
+    with atomic_dataset_dir(root, overwrite=cfg.overwrite) as tmp:
         dataset = LeRobotDataset.create(
             repo_id=cfg.repo_id,
             fps=FPS,
@@ -334,9 +362,7 @@ def convert(cfg: FanucConfig) -> tuple[Path, ConversionReport]:
         )
         mark_in_progress(tmp, "lerobot-tfd-fanuc")
         bar = tqdm(total=len(wanted) if wanted is not None else total, desc="Fanuc episodes", unit="ep")
-        for index, shard, _record, ep in iter_episodes(builder, report, cfg.skip_bad_episodes):
-            if wanted is not None and index not in wanted:
-                continue
+        for index, shard, _record, ep in iter_episodes(builder, report, cfg.skip_bad_episodes, wanted):
             state = ep["steps/observation/state"]
             target, source = joint_velocity_target(state, cfg.velocity_source)
             action = np.concatenate([target, gripper_command(state)[:, None]], axis=1)

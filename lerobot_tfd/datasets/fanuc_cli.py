@@ -1,15 +1,11 @@
 """`lerobot-tfd-fanuc` command line (see `lerobot_tfd.datasets.fanuc`)."""
 
-# No `from __future__ import annotations`: LeRobot's `parser.wrap` reads the config class off the annotation.
+from __future__ import annotations
 
-import logging
-
-from lerobot.configs import parser
-
-from lerobot_tfd.datasets.fanuc import FanucConfig, convert
+from lerobot_tfd.cli import run_cli
+from lerobot_tfd.datasets.fanuc import FanucConfig, FanucConversionError, convert
 
 
-@parser.wrap()
 def fanuc(cfg: FanucConfig) -> None:
     root, report = convert(cfg)
     print(
@@ -19,8 +15,8 @@ def fanuc(cfg: FanucConfig) -> None:
 
 
 def main() -> None:
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    fanuc()
+    """`lerobot-tfd-fanuc` entry point."""
+    run_cli(FanucConfig, fanuc, prog="lerobot-tfd-fanuc", user_errors=(FanucConversionError, FileExistsError))
 
 
 if __name__ == "__main__":

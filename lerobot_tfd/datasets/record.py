@@ -1,25 +1,23 @@
-"""`lerobot-tfd-record`: expert demonstrations as a LeRobotDataset (see `metaworld_record`)."""
+"""`lerobot-tfd-record`: demonstrations as a LeRobotDataset -- MetaWorld experts (`metaworld_record`) or
+Franka Kitchen / Adroit states of a Minari dataset re-rendered (`minari_record`)."""
 
-# No `from __future__ import annotations` here: LeRobot's `parser.wrap` reads the config class off the
-# annotation of `record`, which must be the class, not a string.
+from __future__ import annotations
 
-import logging
-
-from lerobot.configs import parser
-
+from lerobot_tfd.cli import run_cli
 from lerobot_tfd.datasets.metaworld_record import RecordConfig, record_metaworld
 from lerobot_tfd.datasets.minari_record import record_minari
 
 
-@parser.wrap()
 def record(cfg: RecordConfig) -> None:
     root = record_metaworld(cfg) if cfg.suite == "metaworld" else record_minari(cfg)
     print(f"dataset written to {root}")
 
 
 def main() -> None:
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    record()
+    """`lerobot-tfd-record` entry point."""
+    run_cli(
+        RecordConfig, record, prog="lerobot-tfd-record", user_errors=(FileExistsError, NotADirectoryError)
+    )
 
 
 if __name__ == "__main__":

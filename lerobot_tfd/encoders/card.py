@@ -4,14 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from lerobot_tfd.encoders.registry import get_backbone_spec
-
-_FAMILY = {
-    "r3m": "R3M ResNet (Nair et al., *R3M: A Universal Visual Representation for Robot Manipulation*, CoRL 2022)",
-    "mvp": "MVP ViT (Xiao, Radosavovic et al., *Masked Visual Pre-training for Motor Control*, 2022)",
-    "egovlp": "EgoVLP TimeSformer (Lin et al., *Egocentric Video-Language Pretraining*, NeurIPS 2022; "
-    "Frozen-in-Time space-time attention)",
-}
+from lerobot_tfd.encoders.registry import get_backbone_spec, get_family
 
 _CITATION = """@article{huo2023human,
   title   = {Human-oriented Representation Learning for Robotic Manipulation},
@@ -48,7 +41,7 @@ def _fmt(value: Any) -> str:
 
 def render_encoder_card(card_yaml: str, config: dict[str, Any]) -> str:
     """Markdown model card for an encoder whose `config.json` is `config`."""
-    spec = get_backbone_spec(config["backbone"])
+    description = get_family(get_backbone_spec(config["backbone"]).family).card_description
     pre = config["preprocessing"]
     source = config.get("source_checkpoint") or "none (random initialisation)"
     return f"""---
@@ -58,7 +51,7 @@ def render_encoder_card(card_yaml: str, config: dict[str, Any]) -> str:
 # TFDEncoder: `{config["backbone"]}`
 
 A visual encoder for robot learning, packaged by [lerobot_tfd](https://github.com/lerobot-tfd/lerobot_tfd):
-{_FAMILY[spec.family]}, with its preprocessing built in.
+{description}, with its preprocessing built in.
 
 | | |
 |---|---|

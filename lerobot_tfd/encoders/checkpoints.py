@@ -1,20 +1,13 @@
-"""Import of the original R3M, MVP and EgoVLP checkpoints into the package's backbones.
+"""Import of original checkpoint files (R3M's, MVP's, EgoVLP's, ...) into the package's backbones.
 
 The files are read with `torch.load(..., weights_only=True)`: they are pickles, and nothing in them is
-executed. Layouts accepted (see shared/reference/paper_backbones_data.md, sections 2-5):
-
-* **R3M** (`~/.r3m/r3m_{18,34,50}/model.pt`): `torch.load(f)["r3m"]`, a DataParallel state dict with
-  `module.convnet.*` keys plus a language head (`module.lang_enc.*`, `module.lang_rew.*`) that is dropped.
-  Also accepted: the TFD authors' fine-tuned ResNet (`r3m88.pth`: flat, `module.video_model.*`, decoder keys
-  dropped) and a plain torchvision ResNet state dict (ImageNet weights; `fc.*` dropped).
-* **MVP** (`mvp.load(name)` files): `["model"]` (or a flat dict) with timm ViT keys; MAE decoder keys
-  (`decoder_*`, `mask_token`) and classifier heads are dropped.
-* **EgoVLP** (`egovlp.pth`): `["state_dict"]` with `module.video_model.*` keys (text model and projections
-  dropped); the TFD authors' `egovlp84.pth` (flat) too. `temporal_embed` is sliced or padded to the model's
-  frame count, as EgoVLP's `_inflate_positional_embeds` does.
-
-`pos_embed` is resampled (timm's `resample_abs_pos_embed`) when the model runs at another image size than
-the checkpoint. Missing or unexpected keys are an error unless `strict=False`; a shape mismatch always is.
+executed. How each family's files hold its weights is the family's `checkpoint_layout` and hooks (described
+in its module, e.g. `lerobot_tfd.encoders.resnet`; see shared/reference/paper_backbones_data.md, sections
+2-5); this module is the machinery they share: read the file, tell which family it is of, unwrap the state
+dict, strip DataParallel's `module.` and the wrapper prefix, drop the keys of heads, language models and
+decoders, let the family adapt position embeddings (resampled `pos_embed`, a `temporal_embed` fitted to the
+frame count), check shapes and load. Missing or unexpected keys are an error unless `strict=False`; a shape
+mismatch always is.
 """
 
 from __future__ import annotations
@@ -27,10 +20,10 @@ from pathlib import Path
 
 import safetensors.torch
 import torch
-from timm.layers import resample_abs_pos_embed
 from torch import Tensor, nn
 
-from lerobot_tfd.encoders.registry import BackboneSpec
+from lerobot_tfd.encoders.base import Backbone, BackboneSpec
+from lerobot_tfd.encoders.registry import FAMILIES, get_family
 
 logger = logging.getLogger(__name__)
 
@@ -52,17 +45,9 @@ class ImportReport:
     adapted: list[str] = field(default_factory=list)
 
 
-# Per family: where the state dict sits in the file, which key prefixes wrap the backbone, which keys belong
-# to something other than the backbone, and the prefix the package's backbone module uses.
-_CONTAINERS = {"r3m": ("r3m", "state_dict"), "mvp": ("model", "state_dict"), "egovlp": ("state_dict",)}
-_WRAPPERS = {"r3m": ("convnet.", "video_model."), "mvp": ("video_model.",), "egovlp": ("video_model.",)}
-_TARGET_PREFIX = {"r3m": "convnet.", "mvp": "vit.", "egovlp": ""}
-_R3M_NAMES = ("r3m-resnet18", "r3m-resnet34", "r3m-resnet50")
-_KIND = {"r3m": "an R3M / torchvision ResNet", "mvp": "an MVP ViT", "egovlp": "an EgoVLP TimeSformer"}
-# Keys of heads, language models and the TFD decoder (`remove_language_head` in the authors' r3mplus).
+# Keys of heads, language models and decoders that any file may carry next to the backbone (the TFD decoder:
+# `remove_language_head` in the authors' r3mplus); each family's layout adds its own (`foreign`).
 _FOREIGN = (
-    "lang_enc.",
-    "lang_rew.",
     "text_model.",
     "txt_proj.",
     "vid_proj",
@@ -70,7 +55,6 @@ _FOREIGN = (
     "first_decoder_layer",
     "resnet_proj",
     "encoder_layer",
-    "mask_token",
     "head.",
     "fc.",
     "pre_logits.",
@@ -115,63 +99,38 @@ def _flat_tensors(obj: Mapping) -> dict[str, Tensor]:
     return {k: v for k, v in obj.items() if isinstance(k, str) and isinstance(v, Tensor)}
 
 
-def describe_checkpoint(obj: Mapping) -> str | None:
-    """Best guess of the layout of a loaded checkpoint: 'r3m', 'mvp', 'egovlp' or None."""
-    if "r3m" in obj:
-        return "r3m"
-    for key in ("state_dict", "model"):
+def describe_checkpoint(obj: Mapping, families: tuple[type[Backbone], ...] = FAMILIES) -> str | None:
+    """Best guess of the family whose layout a loaded checkpoint has ('r3m', 'mvp', 'egovlp', ...) or None.
+
+    The order of `families` does not matter: a family's own top-level container decides; otherwise the
+    family with the most specific evidence (`Backbone.checkpoint_evidence`) wins, and a tie is no answer.
+    """
+    owners = [f for f in families if (own := f.checkpoint_layout.own_container) is not None and own in obj]
+    if len(owners) == 1:
+        return owners[0].family
+    for key in dict.fromkeys(k for f in families for k in f.checkpoint_layout.containers):
         if isinstance(obj.get(key), Mapping):
             obj = obj[key]
             break
     keys = [k for k in obj if isinstance(k, str)]
-    if any("timeattn." in k or k.endswith("temporal_embed") for k in keys):
-        return "egovlp"
-    if any(k.endswith("blocks.0.attn.qkv.weight") for k in keys):
-        return "mvp"
-    if any(k.endswith("layer1.0.conv1.weight") for k in keys):
-        return "r3m"
-    return None
-
-
-def _resnet_depth(keys: list[str]) -> int | None:
-    """The torchvision ResNet depth a set of `layerX.Y...` keys belongs to."""
-    blocks = {k.split(".")[1] for k in keys if k.startswith("layer3.")}
-    bottleneck = any(".conv3." in k for k in keys)
-    return {(2, False): 18, (6, False): 34, (6, True): 50, (23, True): 101, (36, True): 152}.get(
-        (len(blocks), bottleneck)
-    )
-
-
-def _size_hint(family: str, sd: Mapping[str, Tensor], spec: BackboneSpec) -> str:
-    """'; the file holds a ResNet-50: use backbone ...' when the checkpoint is of another size of the family."""
-    if family == "r3m":
-        depth = _resnet_depth([k.removeprefix("convnet.") for k in sd])
-        if depth and f"resnet{depth}" != spec.name.removeprefix("r3m-"):
-            name = f"r3m-resnet{depth}"
-            use = f": use backbone {name!r}" if name in _R3M_NAMES else " (no such R3M backbone)"
-            return f"; the file holds a ResNet-{depth}{use}"
-        return ""
-    pos = sd.get("vit.pos_embed", sd.get("pos_embed"))
-    if pos is not None and pos.shape[-1] != spec.embed_dim:
-        name = (
-            {384: "mvp-vits16", 768: "mvp-vitb16", 1024: "mvp-vitl16"}.get(pos.shape[-1])
-            if family == "mvp"
-            else None
-        )
-        use = f": use backbone {name!r}" if name else ""
-        return f"; the file's embedding width is {pos.shape[-1]}, the backbone's {spec.embed_dim}{use}"
-    return ""
+    evidence = {f.family: f.checkpoint_evidence(keys) for f in families}
+    best = max(evidence.values(), default=0)
+    winners = [name for name, score in evidence.items() if score == best]
+    return winners[0] if best > 0 and len(winners) == 1 else None
 
 
 def extract_backbone_state_dict(
     obj: Mapping, family: str, path: str | Path
 ) -> tuple[dict[str, Tensor], list[str], str]:
-    """Unwrap, strip prefixes and drop non-backbone keys; keys come back as the backbone module names them.
+    """Unwrap, strip prefixes and drop non-backbone keys; keys come back as the family's original module
+    names them (without the package module's `checkpoint_layout.target_prefix`).
 
     Returns (state dict, dropped keys, a description of the layout found).
     """
+    family_cls = get_family(family)
+    layout_of = family_cls.checkpoint_layout
     layout = "flat state dict"
-    for key in _CONTAINERS[family]:
+    for key in layout_of.containers:
         if isinstance(obj.get(key), Mapping):
             obj, layout = obj[key], f"['{key}']"
             break
@@ -179,12 +138,13 @@ def extract_backbone_state_dict(
     if not tensors:
         raise CheckpointError(
             f"{path}: no tensors found (top-level keys: {sorted(map(str, obj))[:10]}); expected the "
-            f"{family} layout described in lerobot_tfd.encoders.checkpoints"
+            f"{family} layout described in {family_cls.__module__}"
         )
     # A file that wraps its backbone (`convnet.`, `video_model.`) keeps everything else outside it.
     wrapper = next(
-        (w for w in _WRAPPERS[family] if any(k.removeprefix("module.").startswith(w) for k in tensors)), None
+        (w for w in layout_of.wrappers if any(k.removeprefix("module.").startswith(w) for k in tensors)), None
     )
+    foreign = _FOREIGN + layout_of.foreign
     stripped: dict[str, Tensor] = {}
     dropped: list[str] = []
     for key, value in tensors.items():
@@ -194,47 +154,13 @@ def extract_backbone_state_dict(
                 dropped.append(key)
                 continue
             name = name[len(wrapper) :]
-        if name.startswith(_FOREIGN):
+        if name.startswith(foreign):
             dropped.append(key)
             continue
         stripped[name] = value
     data_parallel = any(k.startswith("module.") for k in tensors)
     layout += f" with {'module.' if data_parallel else ''}{wrapper or ''}* keys"
     return stripped, dropped, layout
-
-
-def _adapt_positional(
-    sd: dict[str, Tensor], target: Mapping[str, Tensor], family: str, temporal_fix: str
-) -> list[str]:
-    """Resample `pos_embed` to the model's grid and fit `temporal_embed` to its frame count, in place."""
-    adapted = []
-    pos_key = "vit.pos_embed" if family == "mvp" else "pos_embed"
-    src_key = pos_key.removeprefix("vit.")
-    if family in ("mvp", "egovlp") and src_key in sd and pos_key in target:
-        have, want = sd[src_key], target[pos_key]
-        if have.ndim == 3 and have.shape[1] != want.shape[1] and have.shape[2] == want.shape[2]:
-            side = int(round((want.shape[1] - 1) ** 0.5))
-            sd[src_key] = resample_abs_pos_embed(have.float(), new_size=[side, side], num_prefix_tokens=1)
-            adapted.append(f"pos_embed resampled from {have.shape[1] - 1} to {want.shape[1] - 1} patches")
-    if family == "egovlp" and "temporal_embed" in sd and "temporal_embed" in target:
-        have, want_frames = sd["temporal_embed"], target["temporal_embed"].shape[1]
-        frames = have.shape[1]
-        if frames > want_frames:
-            sd["temporal_embed"] = have[:, :want_frames]
-            adapted.append(f"temporal_embed sliced from {frames} to {want_frames} frames")
-        elif frames < want_frames:
-            if temporal_fix == "zeros":
-                new = have.new_zeros(have.shape[0], want_frames, have.shape[2])
-                new[:, :frames] = have
-            elif temporal_fix == "interp":
-                new = torch.nn.functional.interpolate(
-                    have.float()[None], size=(want_frames, have.shape[2]), mode="bilinear", align_corners=True
-                )[0]
-            else:
-                raise ValueError(f"`temporal_fix` must be 'zeros' or 'interp', got {temporal_fix!r}")
-            sd["temporal_embed"] = new
-            adapted.append(f"temporal_embed {temporal_fix}-inflated from {frames} to {want_frames} frames")
-    return adapted
 
 
 def load_original_checkpoint(
@@ -244,24 +170,25 @@ def load_original_checkpoint(
     strict: bool = True,
     temporal_fix: str = "zeros",
 ) -> ImportReport:
-    """Load an original checkpoint file of `spec.family` into `backbone` (an `R3MResNet`, `MVPViT` or
-    `SpaceTimeTransformer` built for `spec`).
+    """Load an original checkpoint file of `spec.family` into `backbone` (the family's module built for
+    `spec`).
 
     Raises `CheckpointError` naming the file when it is unreadable, of another family, of another size, or
     (with `strict=True`) leaves keys missing or unexpected.
     """
     family = spec.family
+    family_cls = get_family(family)
     obj = read_checkpoint_file(path)
     found = describe_checkpoint(obj)
     if found is not None and found != family:
         raise CheckpointError(
-            f"{path}: not a {family} checkpoint for backbone {spec.name!r}; it looks like {_KIND[found]} "
-            f"checkpoint (use a {found}-* backbone)"
+            f"{path}: not a {family} checkpoint for backbone {spec.name!r}; it looks like "
+            f"{get_family(found).kind} checkpoint (use a {found}-* backbone)"
         )
     sd, dropped, layout = extract_backbone_state_dict(obj, family, path)
-    prefix = _TARGET_PREFIX[family]
+    prefix = family_cls.checkpoint_layout.target_prefix
     target = backbone.state_dict()
-    adapted = _adapt_positional(sd, target, family, temporal_fix)
+    adapted = family_cls.adapt_checkpoint(sd, target, temporal_fix=temporal_fix)
     sd = {prefix + k: v for k, v in sd.items()}
 
     matched = [k for k in sd if k in target]
@@ -275,7 +202,7 @@ def load_original_checkpoint(
         (k, tuple(sd[k].shape), tuple(target[k].shape)) for k in matched if sd[k].shape != target[k].shape
     ]
     if mismatched:
-        hint = _size_hint(family, sd, spec)
+        hint = family_cls.checkpoint_size_hint(sd, spec)
         shown = ", ".join(f"{k}: file {a} vs model {b}" for k, a, b in mismatched[:5])
         raise CheckpointError(
             f"{path}: {len(mismatched)} tensors have other shapes than backbone {spec.name!r} expects{hint} "
@@ -285,7 +212,7 @@ def load_original_checkpoint(
     result = backbone.load_state_dict(sd, strict=False)
     missing, unexpected = list(result.missing_keys), list(result.unexpected_keys)
     if strict and (missing or unexpected):
-        hint = _size_hint(family, sd, spec)
+        hint = family_cls.checkpoint_size_hint(sd, spec)
         raise CheckpointError(
             f"{path}: keys do not match backbone {spec.name!r} -- {len(missing)} missing "
             f"{missing[:8]}{' ...' if len(missing) > 8 else ''}, {len(unexpected)} unexpected "

@@ -10,6 +10,8 @@ multiply-add.
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor, nn
 from torchvision.transforms import v2
@@ -63,6 +65,10 @@ class ImagePreprocessor(nn.Module):
             raise TypeError(
                 f"`{name}` must be uint8 in [0, 255] or floating point in [0, 1]; got dtype {images.dtype}"
             )
+        if images.numel() == 0:
+            empty = [i for i, n in enumerate(images.shape) if n == 0]
+            what = "is an empty batch" if empty[0] < rank - 3 else "have 0 pixels"
+            raise ValueError(f"`{name}` {what} (shape {tuple(images.shape)}); nothing to encode")
         channel_axis = rank - 3
         if images.shape[channel_axis] == 3:
             return images
@@ -81,6 +87,8 @@ class ImagePreprocessor(nn.Module):
         if not is_u8 and self.check_range:
             lo, hi = torch.aminmax(x.detach())
             lo, hi = float(lo), float(hi)
+            if math.isnan(lo) or math.isnan(hi):
+                raise ValueError("`images` contain NaN values; expected float images in [0, 1]")
             if lo < -FLOAT_RANGE_SLACK:
                 raise ValueError(
                     f"`images` are float with values down to {lo:.3g}; expected [0, 1] -- the encoder normalises "

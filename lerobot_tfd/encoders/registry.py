@@ -1,103 +1,51 @@
-"""The backbone names the package knows, with what each one is and how it wants its input.
+"""The backbone families and names the package knows: a lookup over the family classes.
 
-One `BackboneSpec` per public name (`r3m-resnet18`, ..., `egovlp-timesformer`). The spec is the single place
-that says which architecture a name builds, its embedding width, its native input size and its evaluation
-preprocessing (resize, crop, normalisation), and which original-checkpoint layout it imports.
+A family is one `Backbone` subclass in its own module that carries everything about itself (see
+`lerobot_tfd.encoders.base`); adding one is that module plus one entry in `FAMILIES`. Each family lists its
+public names as `variants`, one `BackboneSpec` per name (`r3m-resnet18`, ..., `egovlp-timesformer`): the
+single place that says which architecture a name builds, its embedding width, its native input size and its
+evaluation preprocessing (resize, crop, normalisation).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Literal
+from lerobot_tfd.encoders.base import IMAGENET_MEAN, IMAGENET_STD, Backbone, BackboneSpec
+from lerobot_tfd.encoders.efficientnet import EfficientNetLite
+from lerobot_tfd.encoders.resnet import R3MResNet
+from lerobot_tfd.encoders.timesformer import SpaceTimeTransformer
+from lerobot_tfd.encoders.vit import MVPViT
 
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
+__all__ = [
+    "BACKBONES",
+    "FAMILIES",
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
+    "BackboneSpec",
+    "available_backbones",
+    "build_backbone",
+    "get_backbone_spec",
+    "get_family",
+]
 
-Family = Literal["r3m", "mvp", "egovlp"]
-
-
-@dataclass(frozen=True)
-class BackboneSpec:
-    """What a backbone name means.
-
-    Args:
-        name: the public name, e.g. `r3m-resnet18`.
-        family: whose checkpoints it imports: `r3m` (R3M's ResNets), `mvp` (MVP's MAE ViTs), `egovlp`
-            (EgoVLP's Frozen-in-Time TimeSformer).
-        arch: architecture keyword arguments for the family's module.
-        embed_dim: width D of the global and dense features.
-        input_size: the square side the backbone was trained at (MVP's ViT-L is a 256 model).
-        resize_size: evaluation preprocessing, shorter side resized to this ...
-        crop_size: ... then a centre crop of this side, then (if it differs) a resize to `input_size`.
-        mean, std: normalisation applied to [0, 1] images.
-        is_video: whether the backbone attends across frames (TimeSformer) or encodes frames one by one.
-        reference: where the architecture and the preprocessing come from.
-    """
-
-    name: str
-    family: Family
-    arch: dict = field(default_factory=dict)
-    embed_dim: int = 0
-    input_size: int = 224
-    resize_size: int = 256
-    crop_size: int = 224
-    mean: tuple[float, float, float] = IMAGENET_MEAN
-    std: tuple[float, float, float] = IMAGENET_STD
-    is_video: bool = False
-    reference: str = ""
-
-    def preprocessing_for(self, image_size: int) -> tuple[int, int]:
-        """The (resize, crop) sides for a model run at `image_size` instead of its native size.
-
-        The ratio of the native recipe is kept (R3M: 256 -> 224, i.e. crop 87.5 % of the shorter side).
-        """
-        if image_size == self.input_size:
-            return self.resize_size, self.crop_size
-        scale = image_size / self.input_size
-        return max(1, round(self.resize_size * scale)), max(1, round(self.crop_size * scale))
+FAMILIES: tuple[type[Backbone], ...] = (R3MResNet, MVPViT, SpaceTimeTransformer, EfficientNetLite)
 
 
-_R3M_REF = "facebookresearch/r3m r3m/models/models_r3m.py (Resize(256), CenterCrop(224), ImageNet Normalize)"
-_MVP_REF = "ir413/mvp mvp/backbones/vit.py + model_zoo.py (ViT-L is the 256-pixel `vitl-256-mae-egosoup`)"
-_EGOVLP_REF = (
-    "showlab/EgoVLP model/video_transformer.py; val transform Resize(256), CenterCrop(256), Resize(224)"
-)
+def _index(families: tuple[type[Backbone], ...]) -> tuple[dict[str, type[Backbone]], dict[str, BackboneSpec]]:
+    """family name -> class and backbone name -> spec, refusing duplicates and strays."""
+    by_family: dict[str, type[Backbone]] = {}
+    backbones: dict[str, BackboneSpec] = {}
+    for cls in families:
+        if not cls.family or cls.family in by_family:
+            raise ValueError(f"{cls.__name__}: family name {cls.family!r} is empty or taken")
+        by_family[cls.family] = cls
+        for spec in cls.variants:
+            if spec.family != cls.family or spec.name in backbones:
+                raise ValueError(f"{cls.__name__}: variant {spec.name!r} is of another family or taken")
+            backbones[spec.name] = spec
+    return by_family, backbones
 
-BACKBONES: dict[str, BackboneSpec] = {
-    spec.name: spec
-    for spec in [
-        BackboneSpec("r3m-resnet18", "r3m", {"depth": 18}, 512, reference=_R3M_REF),
-        BackboneSpec("r3m-resnet34", "r3m", {"depth": 34}, 512, reference=_R3M_REF),
-        BackboneSpec("r3m-resnet50", "r3m", {"depth": 50}, 2048, reference=_R3M_REF),
-        # MVP's ViT-S uses 12 heads of width 32 (timm's vit_small uses 6): mvp/backbones/vit.py::vit_s16.
-        BackboneSpec(
-            "mvp-vits16", "mvp", {"embed_dim": 384, "depth": 12, "num_heads": 12}, 384, reference=_MVP_REF
-        ),
-        BackboneSpec(
-            "mvp-vitb16", "mvp", {"embed_dim": 768, "depth": 12, "num_heads": 12}, 768, reference=_MVP_REF
-        ),
-        BackboneSpec(
-            "mvp-vitl16",
-            "mvp",
-            {"embed_dim": 1024, "depth": 24, "num_heads": 16},
-            1024,
-            input_size=256,
-            resize_size=292,
-            crop_size=256,
-            reference=_MVP_REF,
-        ),
-        BackboneSpec(
-            "egovlp-timesformer",
-            "egovlp",
-            {"embed_dim": 768, "depth": 12, "num_heads": 12},
-            768,
-            resize_size=256,
-            crop_size=256,
-            is_video=True,
-            reference=_EGOVLP_REF,
-        ),
-    ]
-}
+
+_BY_FAMILY, BACKBONES = _index(FAMILIES)
 
 
 def available_backbones() -> list[str]:
@@ -111,3 +59,18 @@ def get_backbone_spec(name: str) -> BackboneSpec:
         return BACKBONES[name]
     except (KeyError, TypeError):
         raise ValueError(f"Unknown backbone {name!r}; expected one of: {', '.join(BACKBONES)}") from None
+
+
+def get_family(family: str) -> type[Backbone]:
+    """The `Backbone` class of a family name (`BackboneSpec.family`, config.json's `family`)."""
+    try:
+        return _BY_FAMILY[family]
+    except (KeyError, TypeError):
+        raise ValueError(
+            f"Unknown backbone family {family!r}; expected one of: {', '.join(_BY_FAMILY)}"
+        ) from None
+
+
+def build_backbone(spec: BackboneSpec, image_size: int, num_frames: int) -> Backbone:
+    """A randomly initialised backbone module for `spec` at `image_size` (no weights are downloaded)."""
+    return get_family(spec.family).build(spec, image_size, num_frames)

@@ -1,4 +1,4 @@
-"""EgoVLP's video backbone: the Frozen-in-Time space-time transformer (divided space-time attention).
+"""The EgoVLP family: the Frozen-in-Time space-time transformer (divided space-time attention).
 
 Architecture as in Bain et al., "Frozen in Time" (ICCV 2021), used by EgoVLP (Lin et al., NeurIPS 2022;
 showlab/EgoVLP `model/video_transformer.py`): a ViT-B/16 whose blocks attend first across time, then across
@@ -17,9 +17,16 @@ Parameter names follow EgoVLP's so its `module.video_model.*` weights load once 
 Time attention starts at zero (EgoVLP's `time_init='zeros'`: qkv 0, proj weight 1), so an untrained model
 begins as a per-frame ViT. Attention uses `scaled_dot_product_attention`; EgoVLP's attention dropout is
 defined there but never applied, so none is here either.
+
+Checkpoints imported (`checkpoint_layout`): EgoVLP's `egovlp.pth`, `["state_dict"]` with
+`module.video_model.*` keys (text model and projections dropped), and the TFD authors' `egovlp84.pth` (flat)
+too. `temporal_embed` is sliced or padded to the model's frame count, as EgoVLP's `_inflate_positional_embeds`
+does, and `pos_embed` resampled when the model runs at another image size than the checkpoint.
 """
 
 from __future__ import annotations
+
+from collections.abc import Mapping
 
 import torch
 import torch.nn.functional as F
@@ -27,9 +34,22 @@ from einops import rearrange, repeat
 from timm.layers import Mlp
 from torch import Tensor, nn
 
-from lerobot_tfd.encoders.base import Backbone, ClipFeatures, trunc_normal_init
+from lerobot_tfd.encoders.base import (
+    Backbone,
+    BackboneSpec,
+    CamLayer,
+    CheckpointLayout,
+    ClipFeatures,
+    embed_width_hint,
+    resample_pos_embed,
+    tokens_to_grid,
+    trunc_normal_init,
+)
 
 PATCH_SIZE = 16
+_EGOVLP_REF = (
+    "showlab/EgoVLP model/video_transformer.py; val transform Resize(256), CenterCrop(256), Resize(224)"
+)
 
 
 class DividedAttention(nn.Module):
@@ -93,6 +113,32 @@ class SpaceTimeTransformer(Backbone):
         num_frames: the most frames a clip may have (length of `temporal_embed`).
     """
 
+    family = "egovlp"
+    variants = (
+        BackboneSpec(
+            "egovlp-timesformer",
+            family,
+            {"embed_dim": 768, "depth": 12, "num_heads": 12},
+            768,
+            resize_size=256,
+            crop_size=256,
+            is_video=True,
+            reference=_EGOVLP_REF,
+        ),
+    )
+    kind = "an EgoVLP TimeSformer"
+    card_description = (
+        "EgoVLP TimeSformer (Lin et al., *Egocentric Video-Language Pretraining*, NeurIPS 2022; "
+        "Frozen-in-Time space-time attention)"
+    )
+    checkpoint_layout = CheckpointLayout(
+        containers=("state_dict",),
+        wrappers=("video_model.",),
+        # A ViT's keys (as MVP's) plus the temporal embedding: more specific than a plain ViT's.
+        markers=("blocks.0.attn.qkv.weight", "temporal_embed"),
+    )
+    cam_layer_name = "blocks[-1].norm1"  # as a ViT's, each frame encoded as a one-frame clip
+    patch_size = PATCH_SIZE
     is_video = True
 
     def __init__(
@@ -130,6 +176,10 @@ class SpaceTimeTransformer(Backbone):
         for block in self.blocks:
             block.timeattn.reset_parameters()
 
+    @classmethod
+    def build(cls, spec: BackboneSpec, image_size: int, num_frames: int) -> SpaceTimeTransformer:
+        return cls(**spec.arch, img_size=image_size, num_frames=num_frames)
+
     @property
     def feature_info(self) -> list[dict]:
         return [{"module": "norm", "num_chs": self.embed_dim, "reduction": PATCH_SIZE}]
@@ -137,7 +187,7 @@ class SpaceTimeTransformer(Backbone):
     def grid_size(self, image_size: int) -> tuple[int, int]:
         return image_size // PATCH_SIZE, image_size // PATCH_SIZE
 
-    def forward_tokens(self, x: Tensor) -> Tensor:
+    def forward_features(self, x: Tensor) -> Tensor:
         """Normalised clips (B, T, 3, H, W) -> all tokens after the final norm (B, 1 + T*P, D)."""
         b, t = x.shape[:2]
         if t > self.num_frames:
@@ -154,15 +204,15 @@ class SpaceTimeTransformer(Backbone):
             tokens = block(tokens, t, p)
         return self.norm(tokens)
 
-    def forward_frames(self, x: Tensor) -> tuple[Tensor, Tensor]:
+    def encode_frames(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """Each image as a one-frame clip, as the TFD downstream code encodes observations.
 
         Normalised images (N, 3, H, W) -> CLS (N, D), patch tokens (N, P, D).
         """
-        tokens = self.forward_tokens(x[:, None])  # (N, 1 + P, D)
+        tokens = self.forward_features(x[:, None])  # (N, 1 + P, D)
         return tokens[:, 0], tokens[:, 1:]
 
-    def forward_clip(self, x: Tensor, mode: str = "joint") -> ClipFeatures:
+    def encode_clips(self, x: Tensor, mode: str = "joint") -> ClipFeatures:
         """Normalised clips (B, T, 3, H, W) -> `ClipFeatures`.
 
         `mode="joint"` (default): one pass with attention across the T frames. `clip_global` is the shared
@@ -171,12 +221,10 @@ class SpaceTimeTransformer(Backbone):
         `mode="frames"`: every frame encoded alone as a one-frame clip (how the TFD downstream code uses
         EgoVLP); `frame_global` is each frame's CLS and `clip_global` their mean.
         """
-        if mode == "frames":
-            return super().forward_clip(x)
         if mode != "joint":
-            raise ValueError(f"`mode` must be 'joint' or 'frames', got {mode!r}")
+            return super().encode_clips(x, mode)  # "frames", or the base class's error
         b, t = x.shape[:2]
-        tokens = self.forward_tokens(x)  # (B, 1 + T*P, D)
+        tokens = self.forward_features(x)  # (B, 1 + T*P, D)
         dense = tokens[:, 1:].unflatten(1, (t, -1))  # (B, T, P, D)
         return ClipFeatures(
             frame_global=dense.mean(dim=2),  # (B, T, D)
@@ -184,3 +232,43 @@ class SpaceTimeTransformer(Backbone):
             clip_global=tokens[:, 0],  # (B, D)
             grid=self.grid_size(x.shape[-1]),
         )
+
+    def cam_layer(self, grid: tuple[int, int]) -> CamLayer:
+        """The last block's `norm1`, the CLS token dropped and the patches reshaped to the grid."""
+        return self.blocks[-1].norm1, tokens_to_grid(grid, 1), self.cam_layer_name
+
+    @classmethod
+    def checkpoint_size_hint(cls, state_dict: Mapping[str, Tensor], spec: BackboneSpec) -> str:
+        return embed_width_hint(cls, state_dict, spec, "pos_embed")
+
+    @classmethod
+    def adapt_checkpoint(
+        cls, state_dict: dict[str, Tensor], target: Mapping[str, Tensor], temporal_fix: str = "zeros"
+    ) -> list[str]:
+        """`pos_embed` resampled to the grid; `temporal_embed` sliced, or extended by `temporal_fix`."""
+        adapted = resample_pos_embed(state_dict, target, "pos_embed", "pos_embed")
+        if "temporal_embed" in state_dict and "temporal_embed" in target:
+            adapted += _fit_temporal_embed(state_dict, target["temporal_embed"].shape[1], temporal_fix)
+        return adapted
+
+
+def _fit_temporal_embed(state_dict: dict[str, Tensor], want_frames: int, temporal_fix: str) -> list[str]:
+    """Slice (more frames) or inflate (fewer: `zeros`, EgoVLP's default, or `interp`) in place."""
+    have = state_dict["temporal_embed"]
+    frames = have.shape[1]
+    if frames > want_frames:
+        state_dict["temporal_embed"] = have[:, :want_frames]
+        return [f"temporal_embed sliced from {frames} to {want_frames} frames"]
+    if frames == want_frames:
+        return []
+    if temporal_fix == "zeros":
+        new = have.new_zeros(have.shape[0], want_frames, have.shape[2])
+        new[:, :frames] = have
+    elif temporal_fix == "interp":
+        new = F.interpolate(
+            have.float()[None], size=(want_frames, have.shape[2]), mode="bilinear", align_corners=True
+        )[0]
+    else:
+        raise ValueError(f"`temporal_fix` must be 'zeros' or 'interp', got {temporal_fix!r}")
+    state_dict["temporal_embed"] = new
+    return [f"temporal_embed {temporal_fix}-inflated from {frames} to {want_frames} frames"]

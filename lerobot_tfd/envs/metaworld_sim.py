@@ -25,6 +25,8 @@ from typing import Any, Literal
 
 import numpy as np
 
+from lerobot_tfd.compat import metaworld_module, metaworld_task_names
+
 logger = logging.getLogger(__name__)
 
 LEROBOT_CORNER2_POS = (0.75, 0.075, 0.7)  # lerobot.envs.metaworld.MetaworldEnv._ensure_env
@@ -36,9 +38,7 @@ RenderQuality = Literal["lerobot", "fast"]
 
 def metaworld_tasks() -> list[str]:
     """The MetaWorld v3 task names LeRobot knows (MT50), e.g. `drawer-open-v3`."""
-    from lerobot.envs.metaworld import TASK_DESCRIPTIONS
-
-    return sorted(TASK_DESCRIPTIONS)
+    return metaworld_task_names()
 
 
 def check_task(task: str) -> str:
@@ -54,16 +54,12 @@ def check_task(task: str) -> str:
 
 def task_description(task: str) -> str:
     """LeRobot's language description of a task (its MetaWorld dataset and env use the same strings)."""
-    from lerobot.envs.metaworld import TASK_DESCRIPTIONS
-
-    return TASK_DESCRIPTIONS[check_task(task)]
+    return metaworld_module().TASK_DESCRIPTIONS[check_task(task)]
 
 
 def expert_policy(task: str) -> Any:
     """MetaWorld 3's scripted expert for `task` (LeRobot's task -> policy mapping)."""
-    from lerobot.envs.metaworld import TASK_POLICY_MAPPING
-
-    return TASK_POLICY_MAPPING[check_task(task)]()
+    return metaworld_module().TASK_POLICY_MAPPING[check_task(task)]()
 
 
 def make_metaworld_env(task: str) -> Any:

@@ -55,6 +55,7 @@ KITCHEN_VIEWS = {
     "left": FreeCamera((-0.35, 0.4, 2.15), 2.1, 70.0, -35.0),
     "right": FreeCamera((-0.2, 0.4, 2.15), 2.1, 125.0, -35.0),
 }
+KITCHEN_RAW_CAMERAS = ("left_cap", "right_cap")  # gymnasium-robotics' own, by name
 KITCHEN_HORIZON = 50
 KITCHEN_GOAL_TOLERANCE = 0.3
 KITCHEN_SUCCESS_STEPS = 5
@@ -114,6 +115,22 @@ def _check(name: str, valid: list[str], what: str) -> str:
         hint = f" Did you mean {' or '.join(close)}?" if close else ""
         raise ValueError(f"Unknown {what} {name!r}.{hint} Valid: {', '.join(valid)}")
     return name
+
+
+def check(suite: str, task: str, view: str) -> None:
+    """Validate a `task` and a `view` of a `suite` (`metaworld`, `kitchen`, `adroit`) as the benchmark names
+    them: a ValueError naming the bad one, with close matches and the valid names."""
+    if suite == "metaworld":
+        mw.check_task(task)
+        metaworld_camera(view)
+    elif suite == "kitchen":
+        _check(task, list(KITCHEN_TASKS), "Franka Kitchen task")
+        _check(view, list(KITCHEN_VIEWS) + list(KITCHEN_RAW_CAMERAS), "Franka Kitchen view")
+    elif suite == "adroit":
+        _check(task, list(ADROIT_TASKS), "Adroit task")
+        _check(view, list(ADROIT_TASKS[task].views), f"Adroit {task} view")
+    else:
+        raise ValueError(f"Unknown suite {suite!r}; valid: metaworld, kitchen, adroit")
 
 
 def _make_gymnasium_robotics(env_id: str, **kwargs: Any) -> Any:
@@ -223,9 +240,14 @@ class SuiteEnv(gym.Env):
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
-        if self._sim is not None and hasattr(self._sim, "close") and not isinstance(self, TFDMetaworldEnv):
-            self._sim.close()
+        if self._sim is not None:
+            self._close_sim()
         self._sim = None
+
+    def _close_sim(self) -> None:
+        """Close the simulator (a gymnasium env); `TFDMetaworldEnv` overrides it."""
+        if hasattr(self._sim, "close"):
+            self._sim.close()
 
 
 class TFDMetaworldEnv(SuiteEnv):
@@ -268,6 +290,10 @@ class TFDMetaworldEnv(SuiteEnv):
     def _reset(self, seed: int | None) -> Any:
         return mw.reset_env(self._sim, seed)
 
+    def _close_sim(self) -> None:
+        """MetaWorld's env is dropped, not closed: its `close()` only tears down a gymnasium renderer that
+        this env never renders with (the `CameraRenderer` does)."""
+
     def _step(self, action: np.ndarray) -> tuple[Any, float, bool]:
         raw, reward, _, _, info = self._sim.step(action)
         return raw, reward, bool(info.get("success", 0))
@@ -298,7 +324,7 @@ class FrankaKitchenEnv(SuiteEnv):
     ) -> None:
         _check(task, list(KITCHEN_TASKS), "Franka Kitchen task")
         self.raw_camera = KITCHEN_VIEWS.get(
-            _check(camera, list(KITCHEN_VIEWS) + ["left_cap", "right_cap"], "Franka Kitchen view"), camera
+            _check(camera, list(KITCHEN_VIEWS) + list(KITCHEN_RAW_CAMERAS), "Franka Kitchen view"), camera
         )
         super().__init__(task, camera, image_size, render_quality)
         self.joint, self.goal, self.task_description = KITCHEN_TASKS[task]

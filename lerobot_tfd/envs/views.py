@@ -17,6 +17,7 @@ Views compare by the camera they render: MetaWorld's `left` and `corner2` are th
 from __future__ import annotations
 
 import json
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,6 +26,8 @@ from lerobot.configs import PipelineFeatureType, PolicyFeature
 from lerobot.processor import InfoProcessorStep, ProcessorStepRegistry
 
 from lerobot_tfd.envs import suites
+
+logger = logging.getLogger(__name__)
 
 INFO_KEY = "tfd_view"
 RECORD_FILE = Path("meta") / "tfd_record.json"
@@ -58,6 +61,19 @@ def dataset_views(root: str | Path) -> tuple[str | None, dict[str, str]]:
             f"(`cameras` or `camera_keys`); got suite={suite!r}, cameras={cameras!r}"
         )
     return suite, {str(key): str(camera) for camera, key in cameras.items()}
+
+
+def dataset_task(root: str | Path) -> str | None:
+    """The task a `lerobot-tfd-record` dataset demonstrates (its recorded `config.task`); None for others."""
+    path = Path(root) / RECORD_FILE
+    if not path.is_file():
+        return None
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path}: not a readable lerobot-tfd-record file ({err})") from err
+    task = (meta.get("config") or {}).get("task") if isinstance(meta, dict) else None
+    return str(task) if task else None
 
 
 def view_mismatch(
@@ -108,4 +124,15 @@ class EnvViewInfoStep(InfoProcessorStep):
     def transform_features(
         self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
     ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+        """Unchanged. LeRobot 0.7's `lerobot-eval` reads this just before it checks a checkpoint's features
+        against the env's, so the package says here which camera this env gives (and how to map another)."""
+        if self.image_key in features.get(PipelineFeatureType.OBSERVATION, {}):
+            logger.info(
+                "%s env: camera `%s` is view `%s` (--env.camera picks another view); a policy trained on another "
+                'camera key evaluates here with --rename_map=\'{"%s": "<its camera key>"}\'',
+                SUITE_NAMES.get(self.suite, self.suite),
+                self.image_key,
+                self.camera,
+                self.image_key,
+            )
         return features

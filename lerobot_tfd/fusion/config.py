@@ -48,6 +48,11 @@ class FusionConfig:
         cost_class, cost_bbox, cost_giou: Hungarian matching costs.
         loss_ce, loss_bbox, loss_giou: SCOD loss term weights; `no_object_weight` down-weights no-object in CE.
         init_log_var: initial s_i = log(sigma_i^2) of the uncertainty weighting (0: sigma 1).
+        aux_loss: DETR's auxiliary decoding losses. While training, the decoder also applies the SCOD heads
+            after each of its first `num_layers - 1` layers (`aux_outputs`); each layer is matched on its own
+            and its CE / L1 / GIoU, weighted as the last layer's, join the SCOD task loss (logged as
+            `scod_ce_<i>`, `scod_l1_<i>`, `scod_giou_<i>`). Off by default: the paper trains on the last
+            layer only.
     """
 
     tasks: str = "all"
@@ -70,6 +75,7 @@ class FusionConfig:
     loss_giou: float = 2.0
     no_object_weight: float = 0.1
     init_log_var: float = 0.0
+    aux_loss: bool = False
 
     def __post_init__(self) -> None:
         if self.tasks not in TASK_SETS:

@@ -15,9 +15,16 @@ identity rides on a learned query embedding added to queries and keys at every l
 memory position embeddings are added to keys only. Post-norm by default (DETR, the authors' prototype);
 `norm_first=True` gives pre-norm. The paper's "10 MLP layers for 10 different task tokens" are kept: each SCOD
 token has its own class and box heads (`TokenwiseLinear`), not DETR's shared ones.
+
+With `aux_loss=True` (DETR's auxiliary decoding losses) and while training, the output also holds
+`aux_outputs`: one dict of `scod_logits` / `scod_boxes` per earlier layer (layers 0 .. num_layers - 2, in
+order), the same SCOD heads (after the same final norm) applied to that layer's tokens. Evaluation outputs
+never carry it, so metrics and gathering code see the same keys with the flag on or off.
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -169,14 +176,20 @@ class TaskFusionDecoder(nn.Module):
     def num_tokens(self) -> int:
         return self.n_time + self.n_space
 
+    def scod_heads(self, z: Tensor) -> dict[str, Tensor]:
+        """Tokens z (B, n_tokens, d) -> `scod_logits` (B, 8, C + 1), `scod_boxes` (B, 8, 4) (cxcywh, 0..1)."""
+        zs = z[:, self.n_time :]
+        return {"scod_logits": self.scod_class_head(zs), "scod_boxes": self.scod_box_head(zs).sigmoid()}
+
     def forward(
         self,
         h_t: Tensor | None = None,
         pos_t: Tensor | None = None,
         h_s: Tensor | None = None,
         pos_s: Tensor | None = None,
-    ) -> dict[str, Tensor]:
-        """h_t (B, N_t, d) with pos_t broadcastable to it; h_s (B, N_s, d) with pos_s -> head outputs."""
+    ) -> dict[str, Any]:
+        """h_t (B, N_t, d) with pos_t broadcastable to it; h_s (B, N_s, d) with pos_s -> head outputs (and,
+        with `aux_loss` while training, `aux_outputs`: a list of num_layers - 1 dicts of SCOD outputs)."""
         ref = h_t if h_t is not None else h_s
         if ref is None:
             raise ValueError("the decoder needs `h_t` (temporal tasks) or `h_s` (SCOD)")
@@ -192,15 +205,19 @@ class TaskFusionDecoder(nn.Module):
             memory["space"] = (h_s, pos_s if pos_s is not None else torch.zeros_like(h_s))
         query_pos = self.query_embed.unsqueeze(0).expand(b, -1, -1)  # (B, n, d)
         z = torch.zeros_like(query_pos)  # DETR: the decoder input starts at zero
-        for layer in self.layers:
+        aux = bool(self.cfg.aux_loss and self.n_space and self.training)
+        intermediate = []
+        for i, layer in enumerate(self.layers):
             z = layer(z, query_pos, memory)
+            if aux and i < len(self.layers) - 1:
+                intermediate.append(self.final_norm(z))
         z = self.final_norm(z)
-        out = {}
+        out: dict = {}
         if self.n_time:
             out["oscc_logits"] = self.oscc_head(z[:, 0])  # (B, 2)
             out["pnr_logits"] = self.pnr_head(z[:, 1])  # (B, T)
         if self.n_space:
-            zs = z[:, self.n_time :]  # (B, 8, d)
-            out["scod_logits"] = self.scod_class_head(zs)  # (B, 8, C + 1)
-            out["scod_boxes"] = self.scod_box_head(zs).sigmoid()  # (B, 8, 4) cxcywh in [0, 1]
+            out |= self.scod_heads(z)  # (B, 8, C + 1), (B, 8, 4)
+        if aux:
+            out["aux_outputs"] = [self.scod_heads(zi) for zi in intermediate]
         return out

@@ -43,7 +43,7 @@ class TFDModel(nn.Module):
                 encoder.embed_dim,
                 d,
                 encoder.num_patches,
-                encoder_layers=config.resnet_adapter_layers if encoder.spec.family == "r3m" else 0,
+                encoder_layers=config.resnet_adapter_layers if encoder.dense_is_conv_map else 0,
                 num_heads=config.num_heads,
                 dim_feedforward=config.dim_feedforward,
                 dropout=config.dropout,

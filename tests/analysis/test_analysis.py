@@ -90,7 +90,7 @@ class _Flat(Backbone):
     def grid_size(self, image_size: int) -> tuple[int, int]:
         return 1, 1
 
-    def forward_frames(self, x):
+    def encode_frames(self, x):
         g = self.proj(x.mean(dim=(2, 3)))
         return g, g[:, None]
 
@@ -127,10 +127,13 @@ class _RegionOnly(Backbone):
     def grid_size(self, image_size: int) -> tuple[int, int]:
         return GRID, GRID
 
-    def forward_frames(self, x):
+    def encode_frames(self, x):
         fmap = self.convnet.layer4(x)
         g = fmap.mean(dim=(2, 3))
         return g, fmap.flatten(2).transpose(1, 2)
+
+    def cam_layer(self, grid):  # the R3M family's layer, as a family defines it
+        return self.convnet.layer4[-1], None, "convnet.layer4[-1]"
 
 
 class _Gate(nn.Module):

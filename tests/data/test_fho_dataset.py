@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from lerobot_tfd.data.annotations import AnnotationError, OSCCClip, read_oscc_pnr
-from lerobot_tfd.data.fho_dataset import FHODataset, nearest_index, sample_window, spread_frames
+from lerobot_tfd.data.annotations import AnnotationError, OSCCClip, read_oscc_pnr, read_scod
+from lerobot_tfd.data.fho_dataset import FHODataset, fho_collate, nearest_index, sample_window, spread_frames
 from lerobot_tfd.data.fho_writer import oscc_row, write_annotations
 from lerobot_tfd.data.frames import FrameReadError
 from tests.fho_fixtures import FPS, REAL_ROW, grey, write_fixture
@@ -32,14 +32,16 @@ def _frame_numbers(sample: dict) -> list[int]:
 @pytest.mark.parametrize("source", ["jpeg", "video"])
 @pytest.mark.parametrize("split", ["train", "val"])
 def test_frames_come_from_the_right_source_frames(root, source, split):
+    """Every frame shows the frame `meta.sampled_frames` names -- SCOD samples from the baselines' JPEG folders
+    too, whose gaps are filled with the nearest annotated frame (meta says which one was shown)."""
     ds = FHODataset(root, split, num_frames=8, image_size=32, source=source, flip=False)
     assert ds.store.kind == source
     for i in range(len(ds)):
         sample = ds[i]
         frames = sample["frames"]
         assert frames.dtype == torch.uint8 and frames.shape == (8, 3, 32, 32)
-        if sample["scod_mask"]:
-            continue
+        if sample["scod_mask"] and source == "jpeg":
+            assert set(_frame_numbers(sample)) <= {20, 30, 31, 40}  # only the annotated frames exist
         tol = 1 if source == "jpeg" else 3  # lossy video
         levels = [float(np.median(f.numpy())) for f in frames]
         expected = [grey(n) for n in _frame_numbers(sample)]
@@ -176,29 +178,102 @@ def test_bad_scod_boxes_are_named(tmp_path):
     # with skip_bad both clips are skipped and counted; an empty split is still an error, with the counts
     with pytest.raises(
         ValueError,
-        match=r"split 'train' is empty .*0 clips kept, skipped: 1 zero-size box, 1 box outside image",
+        match=r"split 'train' is empty .*0 annotation rows .* kept, skipped: 1 zero-size box, 1 box outside image",
     ):
         FHODataset(tmp_path, "train", num_frames=4, image_size=32, tasks=("scod",), skip_bad=True)
 
 
+@pytest.mark.parametrize(
+    "box, why",
+    [
+        ([1.1, 0.5, 0.1, 0.1], "outside"),
+        ([0.5, 0.5, 0.0, 0.2], "zero width"),
+        ([0.5, float("nan"), 0.1, 0.1], "nan"),
+    ],
+)
+def test_bad_boxes_are_refused_by_the_contract_naming_the_clip(root, box, why):
+    """The data contract, not the loss, refuses invalid boxes: where a sample is made (`pack_boxes`) and where
+    a batch is made (`fho_collate`, naming only the clips with a bad box)."""
+    from lerobot_tfd.data.contract import pack_boxes
+    from lerobot_tfd.data.fho_dataset import fho_collate
+
+    with pytest.raises(
+        ValueError, match=r"clip clip7: boxes must be normalised \(cx, cy, w, h\) inside \[0, 1\]"
+    ):
+        pack_boxes(torch.tensor([[0.5, 0.5, 0.2, 0.2], box]), torch.tensor([0, 1]), clip_id="clip7")
+    ds = FHODataset(root, "val", num_frames=4, image_size=32, tasks=("scod",))
+    samples = [ds[0], ds[1], ds[2]]
+    assert fho_collate(samples)["boxes"].shape[0] == 3  # valid samples pass
+    assert samples[1]["box_mask"][0]
+    samples[1]["boxes"][0] = torch.tensor(box)  # a sample made without `pack_boxes`
+    with pytest.raises(ValueError, match=rf"clip \['{samples[1]['clip_id']}'\]: boxes must be normalised"):
+        fho_collate(samples)
+
+
 def test_missing_or_unreadable_frames_are_named(tmp_path):
-    write_fixture(tmp_path, "train", fmt="video", n_pos=2, n_neg=0, with_scod=False, include_real_row=False)
+    """Errors name the clip and the file; with skip_bad an unreadable clip becomes a skip marker (counted by
+    reason), never the next readable clip."""
+    write_fixture(tmp_path, "train", fmt="video", n_pos=3, n_neg=0, with_scod=False, include_real_row=False)
     ds = FHODataset(tmp_path, "train", num_frames=4, image_size=32, source="video", tasks=("oscc",))
     (tmp_path / "full_scale" / "video_pos0_train.mp4").unlink()
     with pytest.raises(
         FrameReadError,
-        match=r"video video_pos0_train not found: looked for .*full_scale/video_pos0_train.mp4",
+        match=r"^clip pos0_train: video video_pos0_train not found: looked for .*full_scale/video_pos0_train.mp4",
     ):
         ds[0]
     (tmp_path / "full_scale" / "video_pos1_train.mp4").write_bytes(b"\x00" * 100)
-    with pytest.raises(FrameReadError, match=r"video_pos1_train.mp4: cannot decode frames"):
+    with pytest.raises(
+        FrameReadError, match=r"^clip pos1_train: .*video_pos1_train.mp4: cannot decode frames"
+    ):
         ds[1]
     skipping = FHODataset(
         tmp_path, "train", num_frames=4, image_size=32, source="video", tasks=("oscc",), skip_bad=True
     )
-    with pytest.raises(FrameReadError, match="no clip of split 'train' could be read"):
-        skipping[0]
-    assert skipping.read_failures["unreadable frames"] == 2
+    assert skipping[0] == {"skipped": {"clip_id": "pos0_train", "split": "train", "reason": "missing frames"}}
+    assert skipping[1] == {
+        "skipped": {"clip_id": "pos1_train", "split": "train", "reason": "unreadable frames"}
+    }
+    assert skipping[2]["clip_id"] == "pos2_train"  # a readable clip is itself
+    assert skipping.read_failures == {"missing frames": 1, "unreadable frames": 1}
+    batch = fho_collate([skipping[0], skipping[2], skipping[1]])
+    assert batch["clip_id"] == ["pos2_train"] and batch["frames"].shape[0] == 1
+    assert [s["clip_id"] for s in batch["skipped"]] == ["pos0_train", "pos1_train"]
+    assert fho_collate([skipping[0]]) == {"skipped": [skipping[0]["skipped"]]}
+
+
+def test_an_existing_clip_file_that_cannot_be_used_says_why(tmp_path):
+    """`clips/<clip_uid>.mp4` exists but the row has no `clip_start_frame`: the error says so, naming the clip."""
+    rows = write_fixture(
+        tmp_path, "train", fmt="video", n_pos=1, n_neg=0, with_scod=False, include_real_row=False
+    )
+    row = rows["oscc"][0]
+    (tmp_path / "clips").mkdir()
+    (tmp_path / "full_scale" / f"{row['video_uid']}.mp4").rename(tmp_path / "clips" / "theclip.mp4")
+    write_annotations(tmp_path, "oscc-pnr", "train", [dict(row, clip_uid="theclip", clip_start_frame=None)])
+    ds = FHODataset(tmp_path, "train", num_frames=4, image_size=32, source="video", tasks=("oscc",))
+    with pytest.raises(
+        FrameReadError,
+        match=r"^clip pos0_train: video video_pos0_train not found: .*; .*clips/theclip.mp4 exists but was not "
+        r"used: the annotation row has no `clip_start_frame`",
+    ):
+        ds[0]
+    write_annotations(tmp_path, "oscc-pnr", "train", [dict(row, clip_uid="theclip", clip_start_frame=0)])
+    ds = FHODataset(tmp_path, "train", num_frames=4, image_size=32, source="video", tasks=("oscc",))
+    assert ds[0]["frames"].shape == (4, 3, 32, 32)  # with the offset the clip file is used
+
+
+def test_scod_sample_ids_are_unique_and_reports_name_their_unit(tmp_path):
+    """Two annotation rows of the same clip give distinct sample ids; the parse report counts rows, and says so."""
+    rows = write_fixture(tmp_path, "train", fmt="jpeg", n_pos=1, n_neg=0, include_real_row=False)
+    scod = rows["scod"]
+    write_annotations(tmp_path, "scod", "train", [scod[0], dict(scod[1], clip_uid=scod[0]["clip_uid"])])
+    frames, report = read_scod(tmp_path / "annotations" / "fho_scod_train.json")
+    ids = [f.clip_key for f in frames]
+    assert len(ids) == 6 and len(set(ids)) == 6
+    assert ids[0] == "scod_clip0_train#0:pre_frame" and ids[3] == "scod_clip0_train#1:pre_frame"
+    assert report.kept == 2 and "2 annotation rows (pre, PNR and post frame each) kept" in str(report)
+    oscc, report = read_oscc_pnr(tmp_path / "annotations" / "fho_oscc-pnr_train.json")
+    assert str(report).endswith("1 clips kept, skipped: none")
 
 
 def test_empty_or_absent_splits(tmp_path):

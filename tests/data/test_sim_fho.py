@@ -11,6 +11,7 @@ import pytest
 from lerobot_tfd.data.fho_dataset import FHODataset
 from lerobot_tfd.data.sim_fho import SynthConfig, synthesize
 from lerobot_tfd.envs import metaworld_sim as mw
+from lerobot_tfd.rundir import unfinished
 
 
 def tiny(out: Path, **kw) -> SynthConfig:
@@ -50,7 +51,7 @@ def test_layout_and_meta(sim_root):
     assert (sim_root / "preview.png").stat().st_size > 1000
     meta = json.loads((sim_root / "meta.json").read_text())
     assert meta["counts"]["train"]["positives"] == 1 and meta["discarded"] == []
-    assert not sim_root.with_name(sim_root.name + ".partial").exists()
+    assert unfinished(sim_root) is None
 
 
 def test_pnr_inside_positives_and_outside_negatives(sim_root):
@@ -134,6 +135,69 @@ def test_bad_inputs(tmp_path):
     (tmp_path / "full" / "x").write_text("x")
     with pytest.raises(FileExistsError, match="exists; choose another --out or pass --overwrite=true"):
         synthesize(tiny(tmp_path / "full"))
+    (tmp_path / "a_file").write_text("x")
+    with pytest.raises(NotADirectoryError, match=r"--out .*a_file is an existing file, not a directory"):
+        synthesize(tiny(tmp_path / "a_file", overwrite=True))
+
+
+def _tree_digest(root: Path) -> dict[str, str]:
+    import hashlib
+
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
+
+
+@pytest.mark.slow
+def test_killed_overwrite_keeps_the_old_output(sim_root, tmp_path):
+    """`--overwrite=true` killed mid-run (kill -9) leaves the previous output exactly as it was; the next run
+    removes the dead run's temporary folder and replaces the output."""
+    import os
+    import shutil
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "fho"
+    shutil.copytree(sim_root, out)
+    before = _tree_digest(out)
+    args = [
+        f"--out={out}",
+        "--overwrite=true",
+        "--tasks=[button-press-topdown-v3]",
+        "--train_rollouts=3",
+        "--val_rollouts=1",
+        "--image_size=64",
+        "--window=32",
+        "--wander_steps=[40, 50]",
+        "--post_steps=8",
+        "--workers=1",
+    ]
+    exe = Path(sys.executable).parent / "lerobot-tfd-synth"
+    proc = subprocess.Popen([str(exe), *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 180
+    tmp = None
+    try:
+        while time.monotonic() < deadline and proc.poll() is None:  # wait until it has written a rollout
+            tmp = unfinished(out)
+            if tmp is not None and any((tmp / "full_scale").glob("*.mp4")):
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, "the synthesiser ended before it could be killed mid-run"
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert tmp is not None and tmp.name == f".fho.tmp-{proc.pid}" and tmp.exists()
+    assert _tree_digest(out) == before  # the old output, byte for byte
+
+    synthesize(tiny(out, overwrite=True, train_rollouts=2))  # the next run cleans up after the dead one
+    assert unfinished(out) is None and not tmp.exists()
+    assert json.loads((out / "meta.json").read_text())["counts"]["train"]["positives"] == 2
 
 
 def test_the_trainer_trains_on_it(sim_root, tmp_path):

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from lerobot_tfd.compat import offline_train_flags
 from lerobot_tfd.datasets.fanuc import (
     FanucConfig,
     FanucConversionError,
@@ -19,7 +20,8 @@ from lerobot_tfd.datasets.fanuc import (
     joint_velocity_target,
     read_builder,
 )
-from lerobot_tfd.datasets.writing import MARKER, check_complete, partial_path
+from lerobot_tfd.datasets.writing import MARKER, check_complete
+from lerobot_tfd.rundir import unfinished
 from tests.fanuc_fixtures import REAL_FIXTURE, joint_angles, write_builder
 
 BIN = Path(sys.executable).parent
@@ -126,6 +128,49 @@ def test_streams_multiple_shards_and_selects_episodes(tmp_path):
     )
 
 
+def test_episodes_outside_the_source_and_reading_stops_after_the_last_wanted(tmp_path, monkeypatch):
+    from lerobot_tfd.datasets import fanuc as fanuc_mod
+
+    src = write_builder(tmp_path / "src", episodes=5, steps=4, shards=2)
+    with pytest.raises(
+        FanucConversionError, match=r"--episodes \[5, 99\] are not episodes of .*: its 5 episodes are 0\.\.4"
+    ):
+        convert(FanucConfig(src=str(src), root=str(tmp_path / "ds"), video=False, episodes=[0, 5, 99]))
+    assert not (tmp_path / "ds").exists()
+
+    real, read = fanuc_mod.read_records, []
+
+    def counting(shard):
+        for n, record in enumerate(real(shard)):
+            read.append((shard.name[-14:], n))
+            yield record
+
+    monkeypatch.setattr(fanuc_mod, "read_records", counting)
+    _, report = convert(FanucConfig(src=str(src), root=str(tmp_path / "ds"), video=False, episodes=[1]))
+    assert report.episodes == 1
+    assert read == [("00000-of-00002", 0), ("00000-of-00002", 1)]  # the second shard is never opened
+
+
+def test_overwrite_replaces_atomically_and_the_cli_names_the_flag(tmp_path):
+    import subprocess
+    import sys
+
+    src = write_builder(tmp_path / "src", episodes=3, steps=4, shards=1)
+    root = tmp_path / "ds"
+    convert(FanucConfig(src=str(src), root=str(root), video=False, episodes=[0]))
+    exe = Path(sys.executable).parent / "lerobot-tfd-fanuc"
+    args = [str(exe), f"--src={src}", f"--root={root}", "--video=false"]
+    refused = subprocess.run(args, capture_output=True, text=True)
+    assert refused.returncode == 1 and "Traceback" not in refused.stderr
+    assert refused.stderr.strip().splitlines()[-1] == (
+        f"lerobot-tfd-fanuc: dataset output {root.resolve()} already exists; choose another --root or pass "
+        "--overwrite=true"
+    )
+    done = subprocess.run([*args, "--overwrite=true"], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert json.loads((root / "meta" / "info.json").read_text())["total_episodes"] == 3
+
+
 @pytest.mark.parametrize(
     "damage, match",
     [
@@ -206,7 +251,7 @@ def test_interrupted_conversion_is_detected(tmp_path, monkeypatch):
     root = tmp_path / "ds"
     with pytest.raises(KeyboardInterrupt):
         convert(FanucConfig(src=str(REAL_FIXTURE), root=str(root), video=False))
-    assert not root.exists() and (partial_path(root.resolve()) / MARKER).exists()
+    assert not root.exists() and (unfinished(root.resolve()) / MARKER).exists()
     with pytest.raises(RuntimeError, match="was not finished"):
         check_complete(root)
 
@@ -304,6 +349,7 @@ def test_lerobot_train_on_the_converted_dataset(converted, tmp_path):
             "--batch_size=4",
             "--num_workers=0",
             "--save_freq=3",
+            *offline_train_flags(),
             f"--output_dir={tmp_path / 'train'}",
         ],
         capture_output=True,

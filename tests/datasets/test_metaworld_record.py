@@ -14,15 +14,17 @@ import torch
 
 from lerobot_tfd.datasets import metaworld_record as rec
 from lerobot_tfd.datasets.metaworld_record import RecordConfig, record_metaworld
-from lerobot_tfd.datasets.writing import MARKER, check_complete, partial_path
+from lerobot_tfd.datasets.writing import MARKER, check_complete
 from lerobot_tfd.envs import metaworld_sim as mw
+from lerobot_tfd.rundir import unfinished
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
 _COMPARE_WITH_LEROBOT = r"""
 import json, sys, numpy as np
-from lerobot.envs.metaworld import MetaworldEnv
+from lerobot_tfd.compat import metaworld_module
 from lerobot_tfd.envs import metaworld_sim as mw
+MetaworldEnv = metaworld_module().MetaworldEnv  # LeRobot's own env, wherever this LeRobot keeps it
 
 seed, actions = 7, np.random.default_rng(0).uniform(-1, 1, size=(3, 4)).astype(np.float32)
 env = MetaworldEnv("drawer-open-v3", obs_type="pixels_agent_pos")
@@ -51,6 +53,7 @@ print(json.dumps(out))
 """
 
 
+@pytest.mark.lerobot_compat
 def test_renderer_and_states_match_lerobots_env():
     env = dict(os.environ, PYTHONPATH=str(REPO_ROOT), MUJOCO_GL="osmesa", PYOPENGL_PLATFORM="osmesa")
     out = subprocess.run(
@@ -77,6 +80,7 @@ def two_demos(tmp_path_factory) -> Path:
     return root
 
 
+@pytest.mark.lerobot_compat
 def test_recorded_dataset_is_a_lerobot_dataset(two_demos):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -91,10 +95,11 @@ def test_recorded_dataset_is_a_lerobot_dataset(two_demos):
     assert item["task"] == "Open a drawer"
     meta = json.loads((two_demos / "meta" / "tfd_record.json").read_text())
     assert [e["seed"] for e in meta["episodes"]] == [3, 4] and meta["expert"] == "SawyerDrawerOpenV3Policy"
-    assert not (two_demos / MARKER).exists() and not partial_path(two_demos.resolve()).exists()
+    assert not (two_demos / MARKER).exists() and unfinished(two_demos.resolve()) is None
     check_complete(two_demos)
 
 
+@pytest.mark.lerobot_compat
 def test_episodes_replay_to_success_from_their_seeds(two_demos):
     """The stored seed, states and actions are the ones that happened: replaying them reproduces the run."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -159,9 +164,9 @@ def test_interrupted_recording_leaves_no_dataset(tmp_path, monkeypatch):
     cfg = RecordConfig(root=str(root), n_episodes=2, image_size=32, render="fast", max_steps=200)
     with pytest.raises(KeyboardInterrupt):
         record_metaworld(cfg)
-    assert not root.exists() and (partial_path(root.resolve()) / MARKER).exists()
+    assert not root.exists() and (unfinished(root.resolve()) / MARKER).exists()
     with pytest.raises(RuntimeError, match="was not finished"):
         check_complete(root)
     monkeypatch.setattr(rec, "rollout_expert", real)
     record_metaworld(cfg)  # a new run replaces the stale partial output
-    assert check_complete(root) and not partial_path(root.resolve()).exists()
+    assert check_complete(root) and unfinished(root.resolve()) is None

@@ -33,7 +33,7 @@ def _check_features(encoder: TFDEncoder, size: int, frames: int) -> None:
     with torch.no_grad():
         feats = encoder.encode_clips(clips)
         emb = encoder(clips[:, 0])
-        glob, dense = encoder.forward_features(clips[:, 0])
+        glob, dense = encoder.encode_frames(clips[:, 0])
     assert encoder.embed_dim == d
     assert feats.frame_global.shape == (2, frames, d)
     assert feats.dense.shape == (2, frames, h * w, d)
@@ -56,7 +56,12 @@ def test_shapes_at_standard_size(name):
     spec = get_backbone_spec(name)
     encoder = TFDEncoder.from_backbone(name, num_frames=2)
     assert encoder.image_size == spec.input_size
-    expected_grid = {"r3m": (7, 7), "mvp": (spec.input_size // 16,) * 2, "egovlp": (14, 14)}[spec.family]
+    expected_grid = {
+        "r3m": (7, 7),
+        "mvp": (spec.input_size // 16,) * 2,
+        "egovlp": (14, 14),
+        "imagenet": (-(-spec.input_size // 32),) * 2,  # EfficientNet-Lite: 7, 8, 9 at 224, 240, 260
+    }[spec.family]
     assert encoder.grid_size == expected_grid
     _check_features(encoder, spec.input_size, frames=2)
 
@@ -70,6 +75,9 @@ def test_names_and_widths_are_the_papers():
         "mvp-vitb16",
         "mvp-vitl16",
         "egovlp-timesformer",
+        "imagenet-efficientnet-lite0",
+        "imagenet-efficientnet-lite1",
+        "imagenet-efficientnet-lite2",
     ]
     assert {n: s.embed_dim for n, s in BACKBONES.items()} == {
         "r3m-resnet18": 512,
@@ -79,6 +87,9 @@ def test_names_and_widths_are_the_papers():
         "mvp-vitb16": 768,
         "mvp-vitl16": 1024,
         "egovlp-timesformer": 768,
+        "imagenet-efficientnet-lite0": 1280,
+        "imagenet-efficientnet-lite1": 1280,
+        "imagenet-efficientnet-lite2": 1280,
     }
     vits = MVPViT(**BACKBONES["mvp-vits16"].arch)
     assert vits.vit.blocks[0].attn.num_heads == 12  # MVP's ViT-S: 12 heads of 32, not timm's 6 of 64
@@ -113,8 +124,8 @@ def test_resnet_matches_torchvision_exactly():
     reference.load_state_dict(backbone.convnet.state_dict())
     x = torch.randn(2, 3, 224, 224)
     with torch.no_grad():
-        glob, dense = backbone.forward_frames(x)
-        fmap = backbone.forward_feature_map(x)
+        glob, dense = backbone.encode_frames(x)
+        fmap = backbone.forward_features(x)
         assert torch.equal(glob, reference(x))
     assert fmap.shape == (2, 512, 7, 7)  # the layer4 map: 7x7 at 224
     assert torch.equal(dense, fmap.flatten(2).transpose(1, 2))
@@ -135,7 +146,7 @@ def test_vit_matches_timm_exactly():
     reference.load_state_dict(backbone.vit.state_dict())
     x = torch.randn(2, 3, 224, 224)
     with torch.no_grad():
-        glob, dense = backbone.forward_frames(x)
+        glob, dense = backbone.encode_frames(x)
         tokens = reference.forward_features(x)
     assert torch.equal(glob, tokens[:, 0])  # CLS after the final norm
     assert torch.equal(dense, tokens[:, 1:])
@@ -190,7 +201,7 @@ def test_spacetime_attention_matches_a_token_by_token_reference():
             param.normal_(0, 0.2)
     x = torch.randn(2, 3, 3, 48, 48)
     with torch.no_grad():
-        ours = model.forward_tokens(x)
+        ours = model.forward_features(x)
         ref = _naive_spacetime(model, x)
     torch.testing.assert_close(ours, ref, rtol=1e-4, atol=1e-4)  # SDPA vs. explicit softmax: rounding only
 
@@ -202,18 +213,18 @@ def test_spacetime_modes():
             param.normal_(0, 0.2)
     clip = torch.randn(1, 3, 3, 32, 32)
     with torch.no_grad():
-        joint = model.forward_clip(clip, mode="joint")
-        frames = model.forward_clip(clip, mode="frames")
-        single = model.forward_tokens(clip[:, :1])
-        cls, _ = model.forward_frames(clip[:, 0])
+        joint = model.encode_clips(clip, mode="joint")
+        frames = model.encode_clips(clip, mode="frames")
+        single = model.forward_features(clip[:, :1])
+        cls, _ = model.encode_frames(clip[:, 0])
     torch.testing.assert_close(frames.frame_global[:, 0], cls)  # per-frame CLS = one-frame clip
     torch.testing.assert_close(cls, single[:, 0])
     torch.testing.assert_close(joint.frame_global, joint.dense.mean(2))
     assert not torch.allclose(joint.clip_global, frames.clip_global)  # joint attention mixes the frames
     with pytest.raises(ValueError, match="at most 4"):
-        model.forward_tokens(torch.randn(1, 5, 3, 32, 32))
+        model.forward_features(torch.randn(1, 5, 3, 32, 32))
     with pytest.raises(ValueError, match="'joint' or 'frames'"):
-        model.forward_clip(clip, mode="both")
+        model.encode_clips(clip, mode="both")
 
 
 def test_untrained_timesformer_starts_as_a_per_frame_vit():
@@ -221,10 +232,10 @@ def test_untrained_timesformer_starts_as_a_per_frame_vit():
     model = SpaceTimeTransformer(embed_dim=32, depth=2, num_heads=4, img_size=32, num_frames=4).eval()
     clip = torch.randn(1, 3, 3, 32, 32)
     with torch.no_grad():
-        joint = model.forward_clip(clip, mode="joint").dense
+        joint = model.encode_clips(clip, mode="joint").dense
         changed = clip.clone()
         changed[:, 2] = torch.randn(3, 32, 32)
-        joint_changed = model.forward_clip(changed, mode="joint").dense
+        joint_changed = model.encode_clips(changed, mode="joint").dense
     # The CLS token couples the frames through space attention, so only frame 2's own tokens may change a lot;
     # frame 0's tokens move only through the CLS key/value they all share.
     assert (joint[:, 2] - joint_changed[:, 2]).abs().mean() > 10 * (

@@ -247,8 +247,8 @@ def test_egovlp_import_fits_temporal_embed(tmp_path, ckpt_frames, model_frames):
     t = min(ckpt_frames, model_frames)
     clip = torch.randn(1, t, 3, 64, 64)
     with torch.no_grad():
-        ours = encoder.backbone.forward_clip(clip)
-        ref = original.forward_tokens(clip)
+        ours = encoder.backbone.encode_clips(clip)
+        ref = original.forward_features(clip)
     assert torch.equal(ours.clip_global, ref[:, 0])
     assert torch.equal(ours.dense, ref[:, 1:].unflatten(1, (t, -1)))
 

@@ -151,9 +151,64 @@ def test_loading_is_strict(tmp_path, r18):
     dropped = next(k for k in state if k.endswith("layer4.1.bn2.weight"))
     del state[dropped]
     save_file(state, weights)
+    config = json.loads((tmp_path / "enc" / "config.json").read_text())
+    del config["weights_sha256"]  # as saved before weights carried a hash: only the structural checks apply
+    (tmp_path / "enc" / "config.json").write_text(json.dumps(config))
     with pytest.raises(ValueError, match=rf"do not match a r3m-resnet18 encoder -- missing \['{dropped}'\]"):
         TFDEncoder.from_pretrained(tmp_path / "enc")
     assert TFDEncoder.from_pretrained(tmp_path / "enc", strict=False).backbone_name == "r3m-resnet18"
+
+
+def test_damaged_truncated_or_invalid_files_are_named(tmp_path, r18):
+    """A saved encoder's weights carry their content hash: 4 KiB overwritten in place (same length, would load
+    and give NaN) or a truncated file is refused naming the file; a config that is not JSON, or holds a bad
+    value, is named too."""
+    from lerobot_tfd.integrity import IntegrityError, sha256_file
+
+    r18.save_pretrained(tmp_path / "enc")
+    weights, config_path = tmp_path / "enc" / "model.safetensors", tmp_path / "enc" / "config.json"
+    config = json.loads(config_path.read_text())
+    assert config["weights_sha256"] == sha256_file(weights)
+    good = weights.read_bytes()
+
+    weights.write_bytes(good[: len(good) // 2] + b"\xff" * 4096 + good[len(good) // 2 + 4096 :])
+    assert weights.stat().st_size == len(good)
+    with pytest.raises(
+        IntegrityError, match=r"model\.safetensors: its content .* is not what .*config\.json records"
+    ):
+        TFDEncoder.from_pretrained(tmp_path / "enc")
+    weights.write_bytes(good[: len(good) - 1000])
+    with pytest.raises(IntegrityError, match=r"model\.safetensors: its content .* damaged or incomplete"):
+        TFDEncoder.from_pretrained(tmp_path / "enc")
+    del config["weights_sha256"]  # without a hash, a truncated file still names itself
+    config_path.write_text(json.dumps(config))
+    with pytest.raises(IntegrityError, match=r"model\.safetensors: not a readable safetensors file"):
+        TFDEncoder.from_pretrained(tmp_path / "enc")
+    weights.write_bytes(good)
+
+    config_path.write_text('{"backbone": "r3m-resnet18", "image_size": ')
+    with pytest.raises(IntegrityError, match=r"config\.json: this TFDEncoder config is not valid JSON"):
+        TFDEncoder.from_pretrained(tmp_path / "enc")
+    config_path.write_text(json.dumps(config | {"image_size": "abc"}))
+    with pytest.raises(ValueError, match=r"config\.json: `image_size` must be a positive integer, got 'abc'"):
+        TFDEncoder.from_pretrained(tmp_path / "enc")
+
+
+def test_bad_values_are_refused():
+    for bad in (0, -32, "abc", 1.5, True):
+        with pytest.raises(ValueError, match=r"`image_size` must be a positive integer"):
+            TFDEncoder.from_backbone("r3m-resnet18", image_size=bad)
+    enc = TFDEncoder.from_backbone("r3m-resnet18", image_size=32)
+    x = torch.rand(2, 3, 32, 32)
+    x[1, 0, 3, 3] = float("nan")
+    with pytest.raises(ValueError, match=r"`images` contain NaN values"):
+        enc(x)
+    with pytest.raises(ValueError, match=r"`images` is an empty batch \(shape \(0, 3, 32, 32\)\)"):
+        enc(torch.rand(0, 3, 32, 32))
+    with pytest.raises(ValueError, match=r"`images` have 0 pixels \(shape \(2, 3, 0, 32\)\)"):
+        enc(torch.rand(2, 3, 0, 32))
+    with pytest.raises(ValueError, match=r"`clips` is an empty batch"):
+        enc.encode_clips(torch.rand(1, 0, 3, 32, 32))
 
 
 def test_not_an_encoder_directory(tmp_path):

@@ -103,8 +103,60 @@ def test_unknown_names_list_the_valid_ones():
         suites.AdroitEnv("relocate", "view_2")
     with pytest.raises(ValueError, match=r"Unknown MetaWorld task 'hamer-v3'"):
         TFDMetaworldEnvConfig(task="hamer-v3")
-    with pytest.raises(ValueError, match=r"different action sizes"):
+    with pytest.raises(ValueError, match=r"env type 'adroit' runs one task, got --env.task='pen,relocate'"):
         AdroitEnvConfig(task="pen,relocate")
+
+
+@pytest.mark.lerobot_compat
+@pytest.mark.parametrize("n_envs", [1, 2])
+def test_lerobots_make_env_builds_the_registered_gymnasium_env(n_envs):
+    """The config classes only name a registered Gymnasium id and its options; LeRobot's own `make_env` (0.6's
+    create_envs, 0.7's gym integration) builds it, with the observations and success LeRobot reads."""
+    import gymnasium as gym
+    from lerobot.envs.factory import make_env
+
+    from lerobot_tfd.compat import LEROBOT_07
+    from lerobot_tfd.envs.registration import GYM_NAMESPACE
+
+    cfg = TFDMetaworldEnvConfig(task="drawer-open-v3", camera="top", image_size=48, episode_length=3)
+    assert cfg.gym_id == f"{GYM_NAMESPACE}/drawer-open-v3" and cfg.gym_id in gym.registry
+    assert type(cfg).create_envs is suites_create_envs()  # nothing overridden but what both versions allow
+    envs = make_env(cfg, n_envs=n_envs)
+    [(group, by_id)] = envs.items()
+    assert group == ("drawer-open-v3" if LEROBOT_07 else "tfd_metaworld")
+    vec = by_id[0]
+    try:
+        obs, _ = vec.reset(seed=[5 + i for i in range(n_envs)])
+        pixels = obs["observation.image"] if LEROBOT_07 else obs["pixels"]
+        assert pixels.shape == (n_envs, 48, 48, 3) and pixels.dtype == np.uint8
+        assert tuple(vec.call("_max_episode_steps")) == (3,) * n_envs
+        for _ in range(3):
+            _, _, _, truncated, info = vec.step(np.zeros((n_envs, 4), dtype=np.float32))
+        assert truncated.all() and "is_success" in info or "final_info" in info
+    finally:
+        vec.close()
+
+
+def suites_create_envs():
+    from lerobot.envs.configs import EnvConfig
+
+    return EnvConfig.create_envs
+
+
+def test_public_check_validates_a_task_and_a_view_of_each_suite():
+    for suite, task, view in (("metaworld", "drawer-open-v3", "top"), ("kitchen", "light_on", "right"),
+                              ("adroit", "pen", "view_4")):  # fmt: skip
+        suites.check(suite, task, view)
+    with pytest.raises(ValueError, match=r"Unknown Franka Kitchen task 'light_of'.*Did you mean light_on"):
+        suites.check("kitchen", "light_of", "left")
+    with pytest.raises(ValueError, match=r"Unknown Franka Kitchen view 'top'"):
+        suites.check("kitchen", "light_on", "top")
+    with pytest.raises(ValueError, match=r"Unknown Adroit pen view 'view_2'"):
+        suites.check("adroit", "pen", "view_2")
+    with pytest.raises(ValueError, match=r"Unknown MetaWorld view 'left_cap2'"):
+        suites.check("metaworld", "drawer-open-v3", "left_cap2")
+    with pytest.raises(ValueError, match=r"Unknown suite 'libero'"):
+        suites.check("libero", "x", "y")
 
 
 # ------------------------------------------------------------------------------------------------- Minari demos
@@ -192,6 +244,7 @@ def test_minari_errors(minari_root, tmp_path, monkeypatch):
 
 
 # ------------------------------------------------------------------------------------------------- lerobot-eval
+@pytest.mark.lerobot_compat
 @pytest.mark.parametrize(
     "env_type, task, camera, proprio, trained_on, mismatch",
     [
@@ -202,6 +255,7 @@ def test_minari_errors(minari_root, tmp_path, monkeypatch):
 )
 def test_lerobot_eval_runs_each_env_type(tmp_path, env_type, task, camera, proprio, trained_on, mismatch):
     suite, view = trained_on
+    batch = 2 if env_type == "tfd_metaworld" else 1
     policy = save_untrained_policy(
         tmp_path / "policy",
         48,
@@ -220,8 +274,9 @@ def test_lerobot_eval_runs_each_env_type(tmp_path, env_type, task, camera, propr
             f"--env.task={task}",
             f"--env.camera={camera}",
             "--env.image_size=48",
-            "--eval.n_episodes=1",
-            "--eval.batch_size=1",
+            # batch 1, and 2 parallel envs for MetaWorld (0.7.1's checkpoint validation takes both)
+            f"--eval.n_episodes={batch}",
+            f"--eval.batch_size={batch}",
             # MetaWorld's full 500-step horizon runs in test_benchmark; a short episode is enough here
             *(["--env.episode_length=100"] if env_type == "tfd_metaworld" else []),
             f"--output_dir={tmp_path / 'eval'}",
@@ -233,7 +288,10 @@ def test_lerobot_eval_runs_each_env_type(tmp_path, env_type, task, camera, propr
     )
     assert out.returncode == 0, out.stderr[-4000:]
     info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
-    assert info["overall"]["n_episodes"] == 1 and info["per_task"][0]["task_group"] == task
+    from lerobot_tfd.compat import LEROBOT_07
+
+    group = task if LEROBOT_07 else env_type  # LeRobot 0.6 names a Gymnasium env's results by its env type
+    assert info["overall"]["n_episodes"] == batch and info["per_task"][0]["task_group"] == group
     assert 0.0 <= info["overall"]["pc_success"] <= 100.0
     # a policy trained on another view warns loudly through lerobot-eval's log, once; the same view is quiet
     warned = out.stderr.count("VIEW MISMATCH") + out.stdout.count("VIEW MISMATCH")
@@ -241,3 +299,45 @@ def test_lerobot_eval_runs_each_env_type(tmp_path, env_type, task, camera, propr
     if mismatch:
         assert "trained on MetaWorld camera `corner2` for `observation.image`" in out.stderr + out.stdout
         assert "evaluated on MetaWorld camera `top` (topview)" in out.stderr + out.stdout
+
+
+@pytest.mark.lerobot_compat
+def test_a_policy_whose_camera_the_env_lacks_gets_lerobots_message_and_the_packages_hint(tmp_path):
+    """A policy trained on `observation.images.main` (e.g. the Fanuc data) evaluated on `tfd_metaworld`, which
+    gives `observation.image`: LeRobot 0.7 refuses it in its checkpoint check, with the package's hint on what
+    the env gives and the --rename_map that maps it; LeRobot 0.6's make_policy refuses it naming --rename_map.
+    With the rename map it runs."""
+    from lerobot_tfd.compat import LEROBOT_07
+
+    policy = save_untrained_policy(tmp_path / "policy", 48, 4, 4, camera_key="observation.images.main")
+    env = dict(os.environ, MUJOCO_GL="osmesa", PYOPENGL_PLATFORM="osmesa", HF_HUB_OFFLINE="1")
+    args = [
+        str(BIN / "lerobot-eval"),
+        f"--policy.path={policy}",
+        "--policy.device=cpu",
+        "--env.type=tfd_metaworld",
+        "--env.camera=top",
+        "--env.image_size=48",
+        "--env.episode_length=5",
+        "--eval.n_episodes=1",
+        "--eval.batch_size=1",
+    ]
+    out = subprocess.run([*args, f"--output_dir={tmp_path / 'a'}"], capture_output=True, text=True, env=env)
+    assert out.returncode != 0
+    log = out.stdout + out.stderr
+    if LEROBOT_07:
+        assert (
+            "Checkpoint feature missing from the simulator (check --rename_map): observation.images.main"
+            in log
+        )
+        assert (
+            "MetaWorld env: camera `observation.image` is view `top` (--env.camera picks another view)" in log
+        )
+        assert '--rename_map=\'{"observation.image": ' in log
+    else:  # LeRobot 0.6's make_policy compares the cameras itself, and names --rename_map
+        assert "Missing features: ['observation.images.main']" in log and "--rename_map" in log
+    renamed = '--rename_map={"observation.image": "observation.images.main"}'
+    ok = subprocess.run(
+        [*args, renamed, f"--output_dir={tmp_path / 'b'}"], capture_output=True, text=True, env=env
+    )
+    assert ok.returncode == 0, ok.stderr[-3000:]

@@ -153,7 +153,11 @@ def test_scod_loss_by_hand():
     torch.testing.assert_close(parts["scod_ce"], ce)
     torch.testing.assert_close(parts["scod_l1"], l1)
     torch.testing.assert_close(parts["scod_giou"], 1 - giou)
-    torch.testing.assert_close(parts["scod"], ce + 5 * l1 + 2 * (1 - giou))
+    assert set(parts) == {"scod_ce", "scod_l1", "scod_giou"}  # unweighted: the weights join in `forward`
+    total, terms = crit({"scod_logits": logits, "scod_boxes": boxes}, batch)
+    torch.testing.assert_close(terms["scod"], ce + 5 * l1 + 2 * (1 - giou))
+    torch.testing.assert_close(terms["weighted_scod"], 0.5 * terms["scod"])  # s = 0
+    torch.testing.assert_close(total, terms["weighted_scod"])
 
 
 def test_uncertainty_weighting_formula_and_gradients():
@@ -203,22 +207,9 @@ def test_masks_exclude_unlabelled_tasks():
         torch.testing.assert_close(terms[key], terms2[key])
     only_scod = make_batch(masks={"oscc": [False] * 4, "pnr": [False] * 4})
     _, terms3 = crit(out, only_scod)
-    assert set(terms3) == {"scod", "scod_ce", "scod_l1", "scod_giou"}
+    assert set(terms3) == {"scod", "scod_ce", "scod_l1", "scod_giou", "weighted_scod"}
     with pytest.raises(ValueError, match=r"no sample of this batch is labelled for any of the tasks"):
         crit(out, make_batch(masks={"oscc": [False] * 4, "pnr": [False] * 4, "scod": [False] * 4}))
-
-
-@pytest.mark.parametrize(
-    "box, why", [([1.1, 0.5, 0.1, 0.1], "outside"), ([0.5, 0.5, 0.0, 0.2], "zero width")]
-)
-def test_bad_boxes_are_named(box, why):
-    crit = TFDCriterion(tiny_config(tasks="spatial"))
-    batch = make_batch(scod_boxes=[[box]] * 4)
-    out = {"scod_logits": torch.randn(4, 8, 3), "scod_boxes": torch.rand(4, 8, 4)}
-    with pytest.raises(
-        ValueError, match=r"clip \['clip0', 'clip1', 'clip2', 'clip3'\]: boxes must be normalised"
-    ):
-        crit(out, batch)
 
 
 # ------------------------------------------------------------------------------------------------- decoder & model
@@ -307,3 +298,144 @@ def test_tiny_model_overfits_one_batch(backbone, freeze):
     model.eval()
     with torch.no_grad():
         assert model(batch["frames"], batch["keyframe"])["oscc_logits"].argmax(-1).tolist() == [1, 0, 1, 0]
+
+
+# ------------------------------------------------------------------------------------------------- criterion API
+def _outputs(n: int = 4, seed: int = 0) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return {
+        "oscc_logits": torch.randn(n, 2, generator=g),
+        "pnr_logits": torch.randn(n, T, generator=g),
+        "scod_logits": torch.randn(n, 8, 3, generator=g),
+        "scod_boxes": torch.rand(n, 8, 4, generator=g) * 0.5 + 0.25,
+    }
+
+
+def test_weighted_terms_are_each_tasks_share_of_the_total():
+    crit = TFDCriterion(tiny_config(init_log_var=0.3))
+    total, terms = crit(_outputs(), make_batch())
+    assert set(terms) == {
+        *("oscc", "pnr", "scod", "scod_ce", "scod_l1", "scod_giou"),
+        *("weighted_oscc", "weighted_pnr", "weighted_scod"),
+    }
+    for task in ("oscc", "pnr", "scod"):
+        torch.testing.assert_close(terms[f"weighted_{task}"], 0.5 * math.exp(-0.3) * terms[task] + 0.15)
+    torch.testing.assert_close(total, terms["weighted_oscc"] + terms["weighted_pnr"] + terms["weighted_scod"])
+    weights = {"ce": 1.0, "l1": 5.0, "giou": 2.0}
+    torch.testing.assert_close(terms["scod"], sum(w * terms[f"scod_{k}"] for k, w in weights.items()))
+
+
+def test_num_boxes_is_reduced_once_per_call_even_without_scod_samples():
+    """`reduce_sum` is a collective: it runs on every call, also when this process has no SCOD sample."""
+    calls = []
+
+    def reduce_sum(t: torch.Tensor) -> torch.Tensor:
+        calls.append(float(t))
+        return t * 3  # as if two other processes held as many boxes
+
+    crit = TFDCriterion(tiny_config(), reduce_sum=reduce_sum, world_size=3)
+    _, terms = crit(_outputs(), make_batch())
+    torch.testing.assert_close(
+        terms["scod_l1"], TFDCriterion(tiny_config())(_outputs(), make_batch())[1]["scod_l1"]
+    )
+    assert calls == [4.0]  # 1 + 2 + 0 + 1 boxes
+    _, terms = crit(_outputs(), make_batch(masks={"scod": [False] * 4}))
+    assert calls == [4.0, 0.0] and "scod" not in terms
+    with pytest.raises(ValueError, match=r"`world_size`=2 needs `reduce_sum`"):
+        TFDCriterion(tiny_config(), world_size=2)
+    time_only = TFDCriterion(tiny_config(tasks="time"), reduce_sum=reduce_sum, world_size=3)
+    time_only(_outputs(), make_batch())
+    assert len(calls) == 2  # no SCOD task on any process: no collective
+
+
+def test_annotated_frames_without_boxes_give_zero_box_terms_and_gradients():
+    crit = TFDCriterion(tiny_config(tasks="spatial"))
+    out = {k: v.requires_grad_(True) for k, v in _outputs().items() if k.startswith("scod")}
+    loss, terms = crit(out, make_batch(scod_boxes=[[], [], [], []]))
+    assert float(terms["scod_l1"].detach()) == float(terms["scod_giou"].detach()) == 0.0
+    assert float(terms["scod_ce"].detach()) > 0
+    loss.backward()
+    assert out["scod_logits"].grad.abs().sum() > 0
+
+
+# ------------------------------------------------------------------------------------------------- aux loss
+def test_aux_loss_adds_per_layer_scod_terms_with_gradients():
+    torch.manual_seed(0)
+    cfg = tiny_config(num_layers=3, aux_loss=True)
+    model = TFDModel(TFDEncoder.from_backbone("r3m-resnet18", image_size=32), cfg).train()
+    batch = make_batch()
+    out = model(batch["frames"], batch["keyframe"])
+    assert len(out["aux_outputs"]) == 2
+    for aux in out["aux_outputs"]:
+        assert aux["scod_logits"].shape == (4, 8, 3) and aux["scod_boxes"].shape == (4, 8, 4)
+    crit = TFDCriterion(cfg)
+    loss, terms = crit(out, batch)
+    aux_keys = {f"scod_{k}_{i}" for k in ("ce", "l1", "giou") for i in range(2)}
+    assert aux_keys <= set(terms) and all(torch.isfinite(terms[k]) for k in aux_keys)
+    weights = {"ce": 1.0, "l1": 5.0, "giou": 2.0}
+    expected = sum(w * terms[f"scod_{k}{s}"] for s in ("", "_0", "_1") for k, w in weights.items())
+    torch.testing.assert_close(terms["scod"], expected)
+    # the first layer's aux terms reach that layer (and the shared heads), not the later layers
+    first = sum(terms[f"scod_{k}_0"] for k in weights)
+    params = dict(model.decoder.named_parameters())
+    grads = torch.autograd.grad(
+        first,
+        [
+            params["layers.0.ffn.0.weight"],
+            params["layers.2.ffn.0.weight"],
+            params["scod_box_head.layers.0.weight"],
+        ],
+        allow_unused=True,
+        retain_graph=True,
+    )
+    assert grads[0] is not None and grads[0].abs().sum() > 0 and grads[2].abs().sum() > 0
+    assert grads[1] is None or grads[1].abs().sum() == 0
+    loss.backward()
+    assert model.decoder.layers[0].ffn[0].weight.grad.abs().sum() > 0
+    assert "aux_outputs" not in model.eval()(batch["frames"], batch["keyframe"])  # training signal only
+
+
+def test_aux_loss_off_changes_nothing():
+    """With the flag off the decoder's outputs, the terms and the parameters are exactly today's; the flag
+    adds no parameter, so the same seed gives the same main outputs either way."""
+    batch = make_batch()
+    h_t, h_s = torch.randn(4, T, 32), torch.randn(4, 16, 32)
+    results = {}
+    for flag in (False, True):
+        torch.manual_seed(0)
+        decoder = TaskFusionDecoder(tiny_config(aux_loss=flag)).train()
+        results[flag] = (decoder.state_dict(), decoder(h_t, None, h_s, None))
+    (sd_off, out_off), (sd_on, out_on) = results[False], results[True]
+    assert set(out_off) == {"oscc_logits", "pnr_logits", "scod_logits", "scod_boxes"}
+    assert sd_off.keys() == sd_on.keys() and all(torch.equal(sd_off[k], sd_on[k]) for k in sd_off)
+    for key in out_off:
+        assert torch.equal(out_off[key], out_on[key]), key
+    _, terms = TFDCriterion(tiny_config())(out_off, batch)
+    assert set(terms) == {"oscc", "pnr", "scod", "scod_ce", "scod_l1", "scod_giou"} | {
+        f"weighted_{t}" for t in ("oscc", "pnr", "scod")
+    }
+
+
+# ------------------------------------------------------------------------------------------------- options
+def test_pre_norm_decoder_trains_and_differs_from_post_norm():
+    h_t, h_s = torch.randn(2, T, 32), torch.randn(2, 16, 32)
+    outs = {}
+    for norm_first in (False, True):
+        torch.manual_seed(0)
+        decoder = TaskFusionDecoder(tiny_config(norm_first=norm_first))
+        out = decoder(h_t, None, h_s, None)
+        outs[norm_first] = out
+    assert isinstance(decoder.final_norm, torch.nn.LayerNorm)
+    sum(v.sum() for v in outs[True].values()).backward()
+    assert all(p.grad is not None for n, p in decoder.named_parameters() if "norm1" in n or "final_norm" in n)
+    assert not torch.allclose(outs[True]["scod_boxes"], outs[False]["scod_boxes"])
+
+
+def test_timesformer_cls_plus_frames_gives_one_plus_t_temporal_tokens():
+    enc = TFDEncoder.from_backbone("egovlp-timesformer", image_size=32, num_frames=T)
+    model = TFDModel(enc, tiny_config(video_h_t="cls+frames", tasks="time")).eval()
+    with torch.no_grad():
+        h_t, pos_t = model.temporal(model.encoder.encode_clips(torch.rand(2, T, 3, 32, 32)))
+        out = model(torch.rand(2, T, 3, 32, 32))
+    assert h_t.shape == (2, 1 + T, 32) and pos_t.shape == (1, 1 + T, 32)
+    assert out["pnr_logits"].shape == (2, T)

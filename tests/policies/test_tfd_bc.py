@@ -55,6 +55,7 @@ def make_batch(b: int = 4, chunk: int = 1, index=None) -> dict:
     return batch
 
 
+@pytest.mark.lerobot_compat
 def test_registered_with_lerobot_by_name():
     assert get_policy_class("tfd_bc") is TFDBCPolicy
     assert TFDBCPolicy.name == "tfd_bc" and TFDBCConfig().type == "tfd_bc"
@@ -76,6 +77,19 @@ def test_head_is_r3ms_protocol():
     assert torch.equal(scaled.out.bias, plain.out.bias * 0.01)
     relu = TFDBCPolicy(make_config(hidden_dims=[32, 16, 8], activation="relu"))
     assert [type(m) for m in relu.head.mlp] == [nn.Linear, nn.ReLU] * 3
+
+
+def test_head_without_input_batchnorm_trains_and_predicts():
+    policy = TFDBCPolicy(make_config(input_batchnorm=False)).train()
+    assert not any(isinstance(m, nn.BatchNorm1d) for m in policy.head.modules())
+    optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
+    before = policy.head.out.weight.detach().clone()
+    loss, _ = policy(make_batch())
+    loss.backward()
+    optimizer.step()
+    assert torch.isfinite(loss) and not torch.equal(policy.head.out.weight, before)
+    with torch.no_grad():
+        assert policy.eval().predict_action_chunk(make_batch(b=1)).shape == (1, 1, 4)
 
 
 def test_preset_is_adam_1e3():
@@ -337,6 +351,7 @@ def test_processors_keep_lerobots_step_names_and_round_trip(tmp_path):
     torch.testing.assert_close(post2(out["action"]), torch.tensor([[0.6, 0.3, 4.3, 1.0]]))
 
 
+@pytest.mark.lerobot_compat
 def test_save_and_load_never_reread_the_encoder_source(tmp_path):
     """A saved policy rebuilds its encoder from config.json + model.safetensors alone: delete the original
     checkpoint, point `encoder` at a Hub id that is nowhere, and loading (offline) still gives the same weights."""
@@ -374,6 +389,47 @@ def test_save_and_load_never_reread_the_encoder_source(tmp_path):
     assert all(torch.equal(loaded[k], ours[k]) for k in ours)
 
 
+@pytest.mark.lerobot_compat
+def test_saved_policy_integrity(tmp_path):
+    """The weights' content hash is in config.json and checked at load: an overwritten or truncated
+    model.safetensors is refused naming it; a config that lost what rebuilds the encoder exactly is refused
+    saying which field and how to repair it (never rebuilt at another size); a config that is not JSON is named."""
+    from lerobot_tfd.integrity import IntegrityError, sha256_file
+
+    policy = TFDBCPolicy(make_config())
+    policy.save_pretrained(tmp_path / "policy")
+    weights, config_path = tmp_path / "policy" / "model.safetensors", tmp_path / "policy" / "config.json"
+    config = json.loads(config_path.read_text())
+    assert config["weights_sha256"] == sha256_file(weights)
+    good = weights.read_bytes()
+    loaded = TFDBCPolicy.from_pretrained(tmp_path / "policy")
+    ours, theirs = policy.state_dict(), loaded.state_dict()
+    assert ours.keys() == theirs.keys() and all(torch.equal(ours[k], theirs[k]) for k in ours)
+
+    weights.write_bytes(good[:4096] + b"\x7f" * 4096 + good[8192:])
+    with pytest.raises(IntegrityError, match=r"model\.safetensors: its content .* damaged or incomplete"):
+        TFDBCPolicy.from_pretrained(tmp_path / "policy")
+    weights.write_bytes(good[:-2048])
+    with pytest.raises(IntegrityError, match=r"model\.safetensors: its content"):
+        TFDBCPolicy.from_pretrained(tmp_path / "policy")
+    config_path.write_text(json.dumps({k: v for k, v in config.items() if k != "weights_sha256"}))
+    with pytest.raises(IntegrityError, match=r"model\.safetensors: not a readable safetensors file"):
+        TFDBCPolicy.from_pretrained(tmp_path / "policy")
+    weights.write_bytes(good)
+
+    for field, edit in (("`resolved_encoder`", {"resolved_encoder": None}),
+                        ("`resolved_encoder.image_size`",
+                         {"resolved_encoder": {**config["resolved_encoder"], "image_size": None}})):  # fmt: skip
+        config_path.write_text(json.dumps(config | edit | {"encoder_image_size": None}))
+        with pytest.raises(
+            ValueError, match=rf"has no {field}: its encoder cannot be rebuilt exactly.*Repair it"
+        ):
+            TFDBCPolicy.from_pretrained(tmp_path / "policy")
+    config_path.write_text(json.dumps(config)[:-20])
+    with pytest.raises(IntegrityError, match=r"config\.json: this tfd_bc policy config is not valid JSON"):
+        TFDBCPolicy.from_pretrained(tmp_path / "policy")
+
+
 def test_encoder_from_a_saved_directory(tmp_path):
     TFDEncoder.from_backbone("r3m-resnet18", image_size=SIZE).save_pretrained(tmp_path / "run" / "encoder")
     policy = TFDBCPolicy(make_config(encoder=str(tmp_path / "run"), encoder_image_size=None))
@@ -400,6 +456,7 @@ def test_model_card_names_the_encoder(monkeypatch):
     assert "library_name: lerobot" in text and len(validated) == 1
 
 
+@pytest.mark.lerobot_compat
 def test_discovered_by_lerobot_cli_without_flags():
     out = subprocess.run(
         [str(Path(sys.executable).parent / "lerobot-train"), "--policy.type=tfd_bc", "--help"],
@@ -413,3 +470,24 @@ def test_discovered_by_lerobot_cli_without_flags():
 
     dist = distribution("lerobot_policy_tfd")
     assert dist.metadata["Name"].startswith("lerobot_policy_")
+
+
+@pytest.mark.lerobot_compat
+def test_config_dtype_is_the_parameters_dtype():
+    """LeRobot 0.7's `dtype` field (parameter storage): a bfloat16 tfd_bc trains a step and acts in bfloat16.
+    LeRobot 0.6 has no such field; the policy stays in float32 there."""
+    from lerobot_tfd.compat import LEROBOT_07
+
+    if not LEROBOT_07:
+        assert (
+            not hasattr(make_config(), "dtype")
+            and TFDBCPolicy(make_config()).head.out.weight.dtype == torch.float32
+        )
+        return
+    policy = TFDBCPolicy(make_config(dtype=torch.bfloat16))
+    assert {p.dtype for p in policy.parameters()} == {torch.bfloat16}
+    loss, _ = policy.forward(make_batch())
+    loss.backward()
+    assert torch.isfinite(loss) and policy.head.out.weight.grad.dtype == torch.bfloat16
+    action = policy.select_action({k: v for k, v in make_batch(b=2).items() if k.startswith("observation")})
+    assert action.shape == (2, 4) and action.dtype == torch.bfloat16

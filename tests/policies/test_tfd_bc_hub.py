@@ -12,6 +12,7 @@ import pytest
 import torch
 from huggingface_hub import CommitInfo, HfApi, ModelCard
 
+from lerobot_tfd.compat import offline_train_flags
 from lerobot_tfd.datasets.metaworld_record import RecordConfig, record_metaworld
 from tests.hub_cache import add_to_hub_cache
 
@@ -27,6 +28,7 @@ def demos(tmp_path_factory) -> Path:
     return root
 
 
+@pytest.mark.lerobot_compat
 def test_push_then_pull_offline(tmp_path, demos, monkeypatch):
     uploads: list[tuple[str, dict[str, bytes]]] = []
 
@@ -76,11 +78,15 @@ def test_push_then_pull_offline(tmp_path, demos, monkeypatch):
             "--num_workers=0",
             "--save_freq=4",
             f"--output_dir={out_dir}",
+            *offline_train_flags(),
         ],
     )
     lerobot_train.main()
 
-    assert [repo for repo, _ in uploads] == ["tfd-test/drawer_bc"] * 3  # model, preprocessor, postprocessor
+    from lerobot_tfd.compat import LEROBOT_07
+
+    # model, preprocessor, postprocessor (LeRobot 0.7: then the model card and train config, in a 4th commit)
+    assert [repo for repo, _ in uploads] == ["tfd-test/drawer_bc"] * (4 if LEROBOT_07 else 3)
     pushed: dict[str, bytes] = {}
     for _, files in uploads:
         pushed |= files
@@ -95,7 +101,11 @@ def test_push_then_pull_offline(tmp_path, demos, monkeypatch):
         "policy_postprocessor_step_0_unnormalizer_processor.safetensors",
     } <= set(pushed)
     card = pushed["README.md"].decode()
-    assert "## Visual encoder" in card and "`r3m-resnet18`" in card and "local/drawer_hub" in card
+    assert (
+        "tfd-encoder-r3m-resnet18" in card and "local/drawer_hub" in card
+    )  # the encoder, in the card's tags
+    if not LEROBOT_07:  # LeRobot 0.6 lets the policy write its card; 0.7 renders its own from the config
+        assert "## Visual encoder" in card and "`r3m-resnet18`" in card
     assert json.loads(pushed["config.json"])["type"] == "tfd_bc"
 
     folder = tmp_path / "pushed"
@@ -111,12 +121,12 @@ def test_push_then_pull_offline(tmp_path, demos, monkeypatch):
 import torch
 import lerobot_policy_tfd  # what LeRobot's CLIs import for us
 from lerobot.configs.policies import PreTrainedConfig
-from lerobot.envs.configs import MetaworldEnv
 from lerobot.policies.factory import make_policy, make_pre_post_processors
+from lerobot_tfd.compat import metaworld_env_config_class
 cfg = PreTrainedConfig.from_pretrained("tfd-test/drawer_bc")
 cfg.pretrained_path = "tfd-test/drawer_bc"
 cfg.device = "cpu"
-policy = make_policy(cfg, env_cfg=MetaworldEnv(task="drawer-open-v3"))   # lerobot-eval's path
+policy = make_policy(cfg, env_cfg=metaworld_env_config_class()(task="drawer-open-v3"))   # lerobot-eval's path
 pre, post = make_pre_post_processors(cfg, pretrained_path="tfd-test/drawer_bc",
                                      preprocessor_overrides={{"device_processor": {{"device": "cpu"}}}})
 obs = torch.load({str(tmp_path / "obs.pt")!r})

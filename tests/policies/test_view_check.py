@@ -54,6 +54,7 @@ def _mismatch_warnings(caplog) -> list[str]:
     return [r.getMessage() for r in caplog.records if "VIEW MISMATCH" in r.getMessage()]
 
 
+@pytest.mark.lerobot_compat
 def test_policy_reads_its_view_from_the_recorded_dataset_and_keeps_it(top_demos, tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
     from lerobot.policies.factory import make_policy
@@ -128,6 +129,7 @@ def test_dataset_views_names_a_bad_record_file(tmp_path):
         views.dataset_views(tmp_path)
 
 
+@pytest.mark.lerobot_compat
 def test_lerobot_eval_stops_on_another_view_with_view_mismatch_error(tmp_path):
     """The setting is a policy flag: `--policy.view_mismatch=error` on a saved policy turns the warning into
     lerobot-eval failing with the message (a Kitchen policy trained on `left`, evaluated on `right`)."""

@@ -53,10 +53,22 @@ class TFDBCConfig(PreTrainedConfig):
         view_mismatch: what evaluating on another view than the training data's does: `warn` (loudly, once
             per camera), `error` (raise) or `ignore`. The env plugins tag their view; see
             `lerobot_tfd.envs.views`.
+        eval_channels_last: run the encoder in channels-last memory layout when selecting actions (~20 %
+            faster for convolutional backbones on CPU; the same numbers to float rounding). Training is
+            unchanged.
+        eval_autocast: `bfloat16` (or `float16` on CUDA) runs the encoder under autocast when selecting
+            actions -- about 2x faster on CPUs with AMX / AVX-512-BF16 and on GPUs, at bf16 precision
+            (features within ~1e-2 relative of float32's). Null (default): full precision.
         resolved_encoder: filled in when the policy is first built -- the architecture `encoder` resolved
             to, so a saved policy is rebuilt without the network or the original checkpoint.
-        train_suite, train_views: filled in from the training dataset's `meta/tfd_record.json` (written by
-            `lerobot-tfd-record`): the suite and the camera of each image key. None for other datasets.
+        train_suite, train_views, train_task: filled in from the training dataset's `meta/tfd_record.json`
+            (written by `lerobot-tfd-record`): the suite, the camera of each image key and the task. None for
+            other datasets.
+        weights_sha256: filled in when the policy is saved -- the content hash of its `model.safetensors`,
+            checked when it is loaded (a damaged or truncated file is refused, naming it).
+        embedding_keys: filled in from a dataset written by `lerobot-tfd-embed` (`meta/tfd_embeddings.json`):
+            {camera key: embedding key}. Training batches then carry each camera's embedding, made by this very
+            encoder (checked), and no image; evaluation encodes the env's frames as always.
     """
 
     # Input / output structure.
@@ -94,11 +106,16 @@ class TFDBCConfig(PreTrainedConfig):
 
     # Evaluation.
     view_mismatch: str = "warn"
+    eval_channels_last: bool = True
+    eval_autocast: str | None = None
 
     # Filled in by the policy; not meant to be set by hand.
     resolved_encoder: dict | None = None
     train_suite: str | None = None
     train_views: dict[str, str] | None = None
+    train_task: str | None = None
+    weights_sha256: str | None = None
+    embedding_keys: dict[str, str] | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -116,6 +133,8 @@ class TFDBCConfig(PreTrainedConfig):
             raise ValueError(
                 f"`hidden_dims` must be a non-empty list of positive widths, got {self.hidden_dims=}"
             )
+        if self.eval_autocast not in (None, "bfloat16", "float16"):
+            raise ValueError(f"`eval_autocast` must be null, bfloat16 or float16, got {self.eval_autocast!r}")
         if self.view_mismatch not in VIEW_MISMATCH:
             raise ValueError(f"`view_mismatch` must be one of {VIEW_MISMATCH}, got {self.view_mismatch=}")
         if self.activation not in ACTIVATIONS:

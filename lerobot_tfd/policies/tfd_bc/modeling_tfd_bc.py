@@ -15,20 +15,31 @@ Batch keys (after the preprocessor):
 
 from __future__ import annotations
 
+import contextlib
 import contextvars
 import logging
 from collections import deque
+from pathlib import Path
 from typing import Any
 
 import torch
 import torch.nn.functional as F
+from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor, nn
 from torchvision.transforms import v2
 
+from lerobot_tfd.compat import LEROBOT_07
+from lerobot_tfd.datasets.embed import (
+    EMBEDDINGS_PREFIX,
+    EmbeddingsMismatchError,
+    identity_differences,
+    read_embeddings_record,
+)
 from lerobot_tfd.encoders import TFDEncoder, load_encoder
 from lerobot_tfd.envs import views
+from lerobot_tfd.integrity import IntegrityError, check_hash, read_json, sha256_file
 from lerobot_tfd.policies.tfd_bc.configuration_tfd_bc import TFDBCConfig
 
 logger = logging.getLogger(__name__)
@@ -157,6 +168,72 @@ class EmbeddingCache:
         self._valid[camera][index] = True
 
 
+def adopt_embeddings(config: TFDBCConfig, record: dict, root: Any) -> None:
+    """Train from a `lerobot-tfd-embed` dataset: each camera's embedding key goes into `embedding_keys`, and out of
+    the input features (LeRobot must neither normalise them nor look for them in an env); the cameras go (back)
+    in, as the images the policy encodes at evaluation. A camera the policy uses without an embedding, or an
+    encoder that is not frozen, is refused."""
+    cameras = record["cameras"]
+    if not cameras:
+        raise EmbeddingsMismatchError(f"dataset {root}: its meta/tfd_embeddings.json names no camera")
+    features = {k: v for k, v in (config.input_features or {}).items() if not k.startswith(EMBEDDINGS_PREFIX)}
+    for camera, entry in cameras.items():
+        features.setdefault(camera, PolicyFeature(type=FeatureType.VISUAL, shape=tuple(entry["shape"])))
+    config.input_features = features
+    missing = [k for k in config.camera_keys if k not in cameras]
+    if missing:
+        raise EmbeddingsMismatchError(
+            f"dataset {root} has embeddings of cameras {sorted(cameras)} but not of {missing}, which the policy "
+            "uses; embed them all with lerobot-tfd-embed, or pick cameras with --policy.image_keys"
+        )
+    if not config.freeze_encoder:
+        raise EmbeddingsMismatchError(
+            f"dataset {root} holds precomputed embeddings, which stand for a frozen encoder; "
+            "--policy.freeze_encoder=false fine-tunes the encoder: train it on the images instead"
+        )
+    config.embedding_keys = {k: cameras[k]["embedding_key"] for k in config.camera_keys}
+
+
+def check_embedding_identity(record: dict, ours: dict, root: Any) -> None:
+    """Refuse embeddings that another encoder, image size, preprocessing or set of weights made."""
+    theirs = {k: v for k, v in record["encoder"].items() if k != "encoder"}
+    differ = identity_differences(theirs, ours)
+    if differ:
+        raise EmbeddingsMismatchError(
+            f"dataset {root}: its embeddings were made by encoder {record['encoder'].get('encoder')!r} "
+            f"({theirs.get('backbone')} at {theirs.get('image_size')} px), not by this policy's encoder "
+            f"({ours.get('backbone')} at {ours.get('image_size')} px); they differ in "
+            + "; ".join(differ)
+            + ". Embed the dataset with the policy's encoder (lerobot-tfd-embed --encoder=...), or train on the "
+            "images"
+        )
+
+
+_ENCODER_ARGS = ("backbone", "image_size")
+
+
+def _saved_encoder_args(config: TFDBCConfig) -> dict:
+    """The arguments that rebuild a saved policy's encoder exactly (`config.resolved_encoder`); a clear refusal
+    when config.json lost them -- never an encoder rebuilt at another size."""
+    saved = config.resolved_encoder or {}
+    missing = [k for k in _ENCODER_ARGS if saved.get(k) is None]
+    if missing:
+        field = "`resolved_encoder`" if not saved else f"`resolved_encoder.{missing[0]}`"
+        raise ValueError(
+            f"config.json of this tfd_bc policy has no {field}: its encoder cannot be rebuilt exactly (the weights "
+            "in model.safetensors fit one architecture and image size). Repair it by writing the encoder's "
+            '`"resolved_encoder": {"backbone": ..., "image_size": ..., "num_frames": ...}` into config.json -- the '
+            "values are in the config.json of the encoder the policy was trained on (or of the lerobot-train run's "
+            "checkpoint) -- or train and save the policy again"
+        )
+    if config.encoder_image_size is not None and config.encoder_image_size != saved["image_size"]:
+        raise ValueError(
+            f"config.json of this tfd_bc policy is inconsistent: `encoder_image_size` is "
+            f"{config.encoder_image_size} but `resolved_encoder.image_size` is {saved['image_size']}"
+        )
+    return saved
+
+
 class TFDBCPolicy(PreTrainedPolicy):
     """Behaviour cloning over a TFDEncoder (see the module docstring)."""
 
@@ -167,13 +244,21 @@ class TFDBCPolicy(PreTrainedPolicy):
         """`kwargs` from LeRobot's factory: `dataset_meta` (the training data's metadata) gives the views the
         policy is trained on (`train_suite`, `train_views`); `dataset_stats` is not needed."""
         super().__init__(config)
+        dataset_meta = kwargs.get("dataset_meta")
+        root = getattr(dataset_meta, "root", None)
+        embeddings = read_embeddings_record(root) if root is not None else None
+        if embeddings is not None:
+            adopt_embeddings(config, embeddings, root)
         config.validate_features()
         self.config = config
-        dataset_meta = kwargs.get("dataset_meta")
-        if getattr(dataset_meta, "root", None) is not None:
-            suite, cams = views.dataset_views(dataset_meta.root)
+        if root is not None:
+            suite, cams = views.dataset_views(root)
             config.train_suite, config.train_views = suite, (cams or None)
+            config.train_task = views.dataset_task(root)
         self.encoder = self._build_encoder(config)
+        if embeddings is not None:
+            check_embedding_identity(embeddings, self.encoder.identity(), root)
+        config.tags = sorted(set(config.tags or []) | set(encoder_tags(config)))
         if config.freeze_encoder:
             self.encoder.requires_grad_(False)
             self.encoder.eval()
@@ -194,16 +279,17 @@ class TFDBCPolicy(PreTrainedPolicy):
         self._checked_views: set[tuple] = set()
         self._batch_hits = self._batch_lookups = 0
         self.reset()
+        dtype = getattr(
+            config, "dtype", None
+        )  # LeRobot 0.7: the parameters' storage dtype, e.g. torch.bfloat16
+        if dtype is not None:
+            self.to(dtype)  # the encoder's preprocessing follows its buffers: images reach it in `dtype` too
 
     # ------------------------------------------------------------------------------------------ building
     @staticmethod
     def _build_encoder(config: TFDBCConfig) -> TFDEncoder:
-        if _LOADING_SAVED_POLICY.get() and config.resolved_encoder:
-            return TFDEncoder(**config.resolved_encoder)
         if _LOADING_SAVED_POLICY.get():
-            logger.warning(
-                "config.json of this tfd_bc policy has no `resolved_encoder`; resolving %r", config.encoder
-            )
+            return TFDEncoder(**_saved_encoder_args(config))
         encoder = load_encoder(
             config.encoder, weights=config.encoder_weights, image_size=config.encoder_image_size
         )
@@ -213,19 +299,54 @@ class TFDBCPolicy(PreTrainedPolicy):
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path: Any, **kwargs: Any) -> TFDBCPolicy:
-        """LeRobot's loading; the encoder comes from `model.safetensors` with everything else."""
+        """LeRobot's loading; the encoder comes from `model.safetensors` with everything else. A local
+        `config.json` that is not JSON is named before LeRobot parses it."""
+        local_config = Path(str(pretrained_name_or_path)) / "config.json"
+        if kwargs.get("config") is None and local_config.is_file():
+            read_json(local_config, "tfd_bc policy config")
         token = _LOADING_SAVED_POLICY.set(True)
         try:
             return super().from_pretrained(pretrained_name_or_path, **kwargs)
         finally:
             _LOADING_SAVED_POLICY.reset(token)
 
+    @classmethod
+    def _load_as_safetensor(cls, model: Any, model_file: str, map_location: str, strict: bool) -> Any:
+        """LeRobot's weight loading, after checking the file's content hash against `config.weights_sha256`
+        (policies saved before the hash existed get the structural checks only)."""
+        from safetensors import SafetensorError
+
+        check_hash(model_file, model.config.weights_sha256, "the policy's config.json (`weights_sha256`)")
+        try:
+            return super()._load_as_safetensor(model, model_file, map_location, strict)
+        except SafetensorError as e:
+            raise IntegrityError(
+                f"{model_file}: not a readable safetensors file ({e}) -- truncated or damaged? download or "
+                "save the policy again"
+            ) from e
+
+    def _save_pretrained(self, save_directory: Path, *args: Any, **kwargs: Any) -> None:
+        """LeRobot's saving (of contiguous weights, as safetensors stores them), then the content hash of
+        `model.safetensors` into `config.json`."""
+        self._encoder_layout(torch.contiguous_format)
+        super()._save_pretrained(save_directory, *args, **kwargs)
+        self.config.weights_sha256 = sha256_file(Path(save_directory) / "model.safetensors")
+        self.config._save_pretrained(save_directory)
+
     def train(self, mode: bool = True) -> TFDBCPolicy:
-        """As nn.Module.train, but a frozen encoder stays in eval mode (its BatchNorm statistics are fixed)."""
+        """As nn.Module.train, but a frozen encoder stays in eval mode (its BatchNorm statistics are fixed).
+        Training uses the standard memory layout (see `eval_channels_last`)."""
         super().train(mode)
         if self.config.freeze_encoder:
             self.encoder.eval()
+        if mode:
+            self._encoder_layout(torch.contiguous_format)
         return self
+
+    def _encoder_layout(self, layout: torch.memory_format) -> None:
+        if getattr(self, "_layout", torch.contiguous_format) != layout:
+            self.encoder.to(memory_format=layout)
+            self._layout = layout
 
     def get_optim_params(self) -> list:
         head = [p for p in self.head.parameters() if p.requires_grad]
@@ -272,6 +393,8 @@ class TFDBCPolicy(PreTrainedPolicy):
         return v2.functional.center_crop(resized, [height, width])
 
     def _encode(self, images: Tensor) -> Tensor:
+        if getattr(self, "_layout", torch.contiguous_format) == torch.channels_last and images.ndim == 4:
+            images = images.contiguous(memory_format=torch.channels_last)
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.config.freeze_encoder):
             return self.encoder(images)
 
@@ -299,11 +422,19 @@ class TFDBCPolicy(PreTrainedPolicy):
         index = batch.get("index")  # dataset batches only: keys the embedding cache
         self._batch_hits = self._batch_lookups = 0
         parts = []
+        embedded = self.config.embedding_keys or {}
         for key in self.config.camera_keys:
+            if (
+                embedded.get(key) in batch
+            ):  # precomputed by this encoder (lerobot-tfd-embed): no image to encode
+                parts.append(batch[embedded[key]].to(self.head.out.weight.dtype))
+                continue
             if key not in batch:
+                have = sorted(k for k in batch if k.startswith("observation"))
                 raise KeyError(
-                    f"tfd_bc expects camera `{key}` in the batch; it has {sorted(k for k in batch if k.startswith('observation'))}"
-                    " (rename cameras with --rename_map)"
+                    f"tfd_bc expects camera `{key}` in the batch; it has {have}. Map an env's camera onto it with "
+                    f"--rename_map='{{\"<the env's key>\": \"{key}\"}}' (the package's env types give theirs as "
+                    "`observation.image`, the view chosen with --env.camera)"
                 )
             parts.append(self._embed_camera(key, self._fit_image(key, batch[key]), index))
         if self.config.proprio_enabled:
@@ -320,13 +451,24 @@ class TFDBCPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
-        """(B, action_dim): the next action, from a queue refilled with `n_action_steps` of a predicted chunk."""
+        """(B, action_dim): the next action, from a queue refilled with `n_action_steps` of a predicted chunk.
+        The encoder runs as `eval_channels_last` and `eval_autocast` say."""
         self.eval()
         self._check_view(batch.get("info"))
         if not self._action_queue:
-            chunk = self.predict_action_chunk(batch)[:, : self.config.n_action_steps]  # (B, n, A)
-            self._action_queue.extend(chunk.transpose(0, 1))
+            if self.config.eval_channels_last:
+                self._encoder_layout(torch.channels_last)
+            with self._eval_autocast():
+                chunk = self.predict_action_chunk(batch)[:, : self.config.n_action_steps]  # (B, n, A)
+            # autocast's output back in the parameters' dtype
+            self._action_queue.extend(chunk.to(self.head.out.weight.dtype).transpose(0, 1))
         return self._action_queue.popleft()
+
+    def _eval_autocast(self) -> Any:
+        if self.config.eval_autocast is None:
+            return contextlib.nullcontext()
+        device = next(self.head.parameters()).device.type
+        return torch.autocast(device, dtype=getattr(torch, self.config.eval_autocast))
 
     def _check_view(self, info: Any) -> None:
         """Warn loudly once per evaluated view that is not the one trained on, or raise on every call
@@ -363,7 +505,8 @@ class TFDBCPolicy(PreTrainedPolicy):
         valid = (
             torch.ones(pred.shape[:2], device=pred.device) if pad is None else (~pad.bool()).to(pred.dtype)
         )
-        sq = F.mse_loss(pred, target, reduction="none") * valid.unsqueeze(-1)  # (B, chunk, A)
+        # in float32 whatever the parameters' dtype (mse_loss's backward refuses mixed dtypes)
+        sq = F.mse_loss(pred.float(), target.float(), reduction="none") * valid.float().unsqueeze(-1)
         counts = valid.sum(dim=1) * self.action_dim  # (B,)
         per_sample = sq.sum(dim=(1, 2)) / counts.clamp_min(1)
         loss = per_sample if reduction == "none" else sq.sum() / counts.sum().clamp_min(1)
@@ -374,8 +517,25 @@ class TFDBCPolicy(PreTrainedPolicy):
 
     # ------------------------------------------------------------------------------------------ Hub
     def generate_model_card(self, *args: Any, **kwargs: Any) -> Any:
-        """LeRobot's card, with a section naming the visual encoder."""
-        card = super().generate_model_card(*args, **kwargs)
+        """LeRobot's card with a section naming the visual encoder.
+
+        LeRobot 0.6 calls this when it pushes a policy (arguments `dataset_repo_id, model_type, license, tags,
+        cfg, dataset_meta`). LeRobot 0.7 renders the pushed card from the config alone, with its own template
+        (the encoder then shows in the card's tags, `encoder_tags`); called here, it returns that card plus
+        the section."""
+        if LEROBOT_07:
+            from lerobot.common.train_utils import generate_model_card
+
+            cfg = args[4] if len(args) > 4 else kwargs.get("cfg")
+            dataset_meta = args[5] if len(args) > 5 else kwargs.get("dataset_meta")
+            card = generate_model_card(self.config, cfg=cfg, dataset_meta=dataset_meta)
+        else:
+            card = super().generate_model_card(*args, **kwargs)
+        card.text = card.text.rstrip() + "\n" + self.encoder_card_section() + "\n"
+        return card
+
+    def encoder_card_section(self) -> str:
+        """The model card's "Visual encoder" section (Markdown)."""
         enc = self.config.resolved_encoder or {}
         fine = enc.get("fine_tuning") or {}
         lines = [
@@ -398,5 +558,13 @@ class TFDBCPolicy(PreTrainedPolicy):
             "Trained with [lerobot_tfd](https://github.com/lerobot-tfd/lerobot_tfd) (`--policy.type=tfd_bc`); "
             "install it (`pip install lerobot_policy_tfd`) to load this policy with `--policy.path`.",
         ]
-        card.text = card.text.rstrip() + "\n" + "\n".join(lines) + "\n"
-        return card
+        return "\n".join(lines)
+
+
+def encoder_tags(config: TFDBCConfig) -> list[str]:
+    """Hub tags naming a policy's encoder (LeRobot puts `config.tags` in the model card's metadata)."""
+    enc = config.resolved_encoder or {}
+    tags = ["lerobot_tfd", f"tfd-encoder-{enc.get('backbone')}"]
+    if enc.get("fine_tuning"):
+        tags.append(f"tfd-fine-tuned-{enc['fine_tuning'].get('tasks', 'all')}")
+    return tags

@@ -1,0 +1,203 @@
+"""One place for run directories: atomic outputs and the settings a resumed run must share.
+
+    with atomic_dir("outputs/sim_fho", overwrite=True) as tmp:   # write everything into `tmp` ...
+        write(tmp)                                               # ... then `tmp` replaces the output
+    check_same_settings(saved, now, keys, what="outputs/run")    # --resume only with the same settings
+
+`atomic_dir` writes into `.<name>.tmp-<pid>` next to the final place and swaps it in only once the body
+finished: an interrupted run (an exception, Ctrl-C, kill -9) leaves the previous output as it was, never half
+of each. The swap is two renames -- the old output to `.<name>.old-<pid>`, the new one into place -- and the
+old one is deleted last; a run killed between the two renames is repaired by the next one (the old output is
+put back). Temporary folders of processes that no longer run are removed when the next writer of the same
+output starts (their pid is in the name; a folder of a live process is left alone).
+"""
+
+from __future__ import annotations
+
+import errno
+import logging
+import os
+import re
+import shutil
+from collections.abc import Iterable, Iterator, Mapping
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+logger = logging.getLogger(__name__)
+
+_SIDE = re.compile(r"^\.(?P<name>.+)\.(?P<kind>tmp|old)-(?P<pid>\d+)$")
+
+
+def tmp_path(final: Path, pid: int | None = None) -> Path:
+    """Where `atomic_dir` writes before `final` is replaced: `.<name>.tmp-<pid>` beside it."""
+    return final.with_name(f".{final.name}.tmp-{os.getpid() if pid is None else pid}")
+
+
+def atomic_write_text(final: Path, text: str) -> None:
+    """Write a small file whole or not at all: through `tmp_path(final)`, then one `os.replace`."""
+    tmp = tmp_path(final)
+    tmp.write_text(text)
+    os.replace(tmp, final)
+
+
+def _old_path(final: Path, pid: int | None = None) -> Path:
+    return final.with_name(f".{final.name}.old-{os.getpid() if pid is None else pid}")
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether a process `pid` runs on this machine (one of ours or not)."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except OSError as e:
+        return e.errno == errno.EPERM  # exists, owned by someone else
+    return True
+
+
+def side_folders(final: Path) -> list[tuple[Path, str, int]]:
+    """(path, `tmp` | `old`, pid) of every temporary or set-aside folder of `final`."""
+    final = Path(final)
+    if not final.parent.is_dir():
+        return []
+    found = []
+    for entry in final.parent.iterdir():
+        match = _SIDE.match(entry.name)
+        if match and match["name"] == final.name:
+            found.append((entry, match["kind"], int(match["pid"])))
+    return sorted(found)
+
+
+def clean_stale(final: Path) -> list[Path]:
+    """Remove the temporary folders of `final` left by dead processes (and this one's own, from an earlier
+    attempt); put an old output back where a run died between the two renames of its swap. Returns what was
+    removed."""
+    return _clean(side_folders(Path(final)))
+
+
+def clean_stale_in(folder: Path) -> list[Path]:
+    """`clean_stale` for every output inside `folder` (e.g. a run's `checkpoints/`)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    found = []
+    for entry in folder.iterdir():
+        match = _SIDE.match(entry.name)
+        if match:
+            found.append((entry, match["kind"], int(match["pid"])))
+    return _clean(sorted(found))
+
+
+def _clean(found: list[tuple[Path, str, int]]) -> list[Path]:
+    removed = []
+    for path, kind, pid in found:
+        final = path.with_name(_SIDE.match(path.name)["name"])
+        if pid != os.getpid() and pid_alive(pid):
+            continue
+        if kind == "old" and not final.exists():
+            logger.warning("restoring %s: a run (pid %d) was stopped while replacing it", final, pid)
+            os.replace(path, final)
+            continue
+        logger.warning("removing %s, left by an interrupted run (pid %d)", path, pid)
+        shutil.rmtree(path, ignore_errors=True)
+        removed.append(path)
+    return removed
+
+
+def _replace(tmp: Path, final: Path) -> None:
+    """Move `tmp` to `final`; an existing `final` stays until the new one is in place."""
+    if final.exists() or final.is_symlink():
+        old = _old_path(final)
+        if old.exists():
+            shutil.rmtree(old)
+        os.replace(final, old)
+        os.replace(tmp, final)
+        if old.is_dir() and not old.is_symlink():
+            shutil.rmtree(old)
+        else:
+            old.unlink()
+    else:
+        os.replace(tmp, final)
+
+
+def check_writable(
+    final: str | Path,
+    *,
+    overwrite: bool,
+    what: str = "output",
+    hint: str | None = None,
+    allow_empty: bool = True,
+) -> Path:
+    """`final` as a Path, or a clear error when it is a file, or an existing folder (non-empty, unless
+    `allow_empty=False`) without `overwrite`. `hint` is the remedy the error names (default: `pass
+    --overwrite=true`)."""
+    final = Path(final).expanduser()
+    if final.exists() and not final.is_dir():
+        raise NotADirectoryError(f"{what} {final} is an existing file, not a directory; choose another path")
+    if final.is_dir() and not overwrite and (not allow_empty or any(final.iterdir())):
+        raise FileExistsError(f"{what} {final} already exists; {hint or 'pass --overwrite=true'}")
+    return final
+
+
+@contextmanager
+def atomic_dir(
+    final: str | Path,
+    *,
+    overwrite: bool = True,
+    what: str = "output",
+    hint: str | None = None,
+    create: bool = True,
+    allow_empty: bool = True,
+) -> Iterator[Path]:
+    """Yield a fresh temporary folder; when the body finishes, it replaces `final` (see the module docstring).
+
+    Args:
+        final: the output folder.
+        overwrite: replace an existing, non-empty `final`; otherwise that is a `FileExistsError` raised before
+            any work is done (an empty folder is always replaced).
+        what: how errors and logs name the output ("dataset", "simulated FHO output", ...).
+        hint: the remedy a `FileExistsError` names (default `pass --overwrite=true`).
+        create: make the temporary folder (False leaves it to the writer, e.g. `LeRobotDataset.create`).
+        allow_empty: an existing empty `final` is replaced without `overwrite` (False: that is an error too).
+
+    On an exception the temporary folder is kept for inspection and `final` is untouched; the next writer of
+    `final` removes it.
+    """
+    final = check_writable(final, overwrite=overwrite, what=what, hint=hint, allow_empty=allow_empty)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    clean_stale(final)
+    tmp = tmp_path(final)
+    if create:
+        tmp.mkdir()
+    try:
+        yield tmp
+    except BaseException:
+        if tmp.exists():
+            logger.error(
+                "%s %s not written: the incomplete output stays in %s for inspection", what, final, tmp
+            )
+        raise
+    if not tmp.exists():
+        raise FileNotFoundError(f"{what} {final}: the writer did not create {tmp}")
+    _replace(tmp, final)
+
+
+def unfinished(final: str | Path) -> Path | None:
+    """The temporary folder of an unfinished write of `final` (a dead or a running writer), if any."""
+    for path, kind, _ in side_folders(Path(final).expanduser()):
+        if kind == "tmp":
+            return path
+    return None
+
+
+# ------------------------------------------------------------------------------------------ resuming
+def check_same_settings(
+    saved: Mapping[str, Any], now: Mapping[str, Any], keys: Iterable[str], *, what: str
+) -> None:
+    """Raise a `ValueError` naming every key of `keys` whose value differs between the saved settings of a run
+    and the current ones: `cannot resume <what>: settings differ from the interrupted run (k: saved a, now b)`."""
+    differ = [k for k in keys if saved.get(k) != now.get(k)]
+    if differ:
+        diff = "; ".join(f"{k}: saved {saved.get(k)!r}, now {now.get(k)!r}" for k in differ)
+        raise ValueError(f"cannot resume {what}: settings differ from the interrupted run ({diff})")

@@ -1,0 +1,68 @@
+#!/usr/bin/env bash
+# The paper's claim, measured with power: does TFD fine-tuning make a pretrained encoder better for
+# MetaWorld manipulation?  Base = the ImageNet EfficientNet-Lite0 (real weights); against it the same base
+# fine-tuned with TFD on all three tasks (`all`) and on the temporal task alone (`time`).
+#
+#   scripts/paper_claim.sh                      # everything, into outputs/paper_claim (~4 h on a 2-core CPU)
+#   OUT=/data/claim scripts/paper_claim.sh      # elsewhere; rerun the same command to resume after a stop
+#
+# Steps (each resumes or is skipped when done):
+#   1. lerobot-tfd-synth  -- simulated FHO clips (FHO_ROOT=<Ego4D FHO> fine-tunes on real Ego4D instead);
+#   2. lerobot-tfd-train  -- fine-tuning of the base, --decoder.tasks=all and --decoder.tasks=time;
+#   3. lerobot-tfd-benchmark -- the three encoders x 3 MetaWorld tasks x one view x 3 training seeds, R3M's
+#      protocol on embedded demonstrations; every policy evaluated on the same start states, paired
+#      differences against the base (hierarchical bootstrap over seeds and episodes), >= 50 paired episodes
+#      per run at the final evaluation.
+# Knobs (environment): OUT, FHO_ROOT, TASKS (JSON list), VIEW, SEEDS (JSON list), IMAGE_SIZE, FT_STEPS,
+# BC_STEPS, EVAL_EVERY, EVAL_EPISODES, FINAL_EPISODES, EVAL_BATCH, EVAL_ASYNC, DEVICE; STOP_AFTER=encoders stops after 2.
+set -euo pipefail
+HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+BIN="${BIN:-$HERE/.venv/bin}"
+OUT="${OUT:-$HERE/outputs/paper_claim}"
+TASKS="${TASKS:-[\"drawer-open-v3\", \"button-press-topdown-v3\", \"hammer-v3\"]}"
+VIEW="${VIEW:-left}"
+SEEDS="${SEEDS:-[0, 1, 2]}"
+IMAGE_SIZE="${IMAGE_SIZE:-112}"
+FT_STEPS="${FT_STEPS:-500}"
+BC_STEPS="${BC_STEPS:-5000}"
+EVAL_EVERY="${EVAL_EVERY:-2500}"
+EVAL_EPISODES="${EVAL_EPISODES:-10}"
+FINAL_EPISODES="${FINAL_EPISODES:-50}"
+EVAL_BATCH="${EVAL_BATCH:-10}"
+EVAL_ASYNC="${EVAL_ASYNC:-true}"  # async envs: 5.95 vs 5.51 episodes/min at batch 10 here (benchmarks/eval_speed.py)
+DEVICE="${DEVICE:-cpu}"
+BASE=imagenet-efficientnet-lite0
+export MUJOCO_GL="${MUJOCO_GL:-osmesa}" HF_HUB_OFFLINE=1
+mkdir -p "$OUT"
+
+# 1. the fine-tuning clips
+FHO="${FHO_ROOT:-$OUT/sim_fho}"
+if [[ -z "${FHO_ROOT:-}" && ! -f "$FHO/meta.json" ]]; then
+  "$BIN/lerobot-tfd-synth" --out="$FHO" --overwrite=true --seed=0 --image_size="$IMAGE_SIZE" --window=32 \
+    --tasks='["drawer-open-v3", "button-press-topdown-v3", "door-open-v3", "window-open-v3"]' \
+    --train_rollouts=4 --val_rollouts=2 --train_perturbed=1 --val_perturbed=1
+fi
+
+# 2. the two fine-tuned encoders
+for TASK in all time; do
+  FT="$OUT/tfd_$TASK"
+  [[ -f "$FT/train_summary.json" ]] && continue
+  RESUME=false; [[ -d "$FT/checkpoints/last" ]] && RESUME=true
+  [[ "$RESUME" == false && -e "$FT" ]] && rm -rf "$FT"
+  "$BIN/lerobot-tfd-train" --encoder="$BASE" --decoder.tasks="$TASK" --decoder.num_frames=8 \
+    --data.root="$FHO" --data.image_size="$IMAGE_SIZE" --steps="$FT_STEPS" --batch_size=4 --lr=1e-4 \
+    --log_freq=50 --save_freq=100 --seed=0 --output_dir="$FT" --resume="$RESUME"
+done
+
+[[ "${STOP_AFTER:-}" == encoders ]] && exit 0
+
+# 3. the comparison
+RESUME=false; [[ -f "$OUT/bench/benchmark_config.json" ]] && RESUME=true
+"$BIN/lerobot-tfd-benchmark" \
+  --encoders="[\"$BASE\", \"$OUT/tfd_all/encoder\", \"$OUT/tfd_time/encoder\"]" \
+  --labels='["imagenet", "imagenet+tfd(all)", "imagenet+tfd(time)"]' \
+  --suite=metaworld --tasks="$TASKS" --views="[\"$VIEW\"]" --seeds="$SEEDS" --image_size="$IMAGE_SIZE" \
+  --steps="$BC_STEPS" --eval_every="$EVAL_EVERY" --eval.n_episodes="$EVAL_EPISODES" \
+  --eval.final_n_episodes="$FINAL_EPISODES" --eval.batch_size="$EVAL_BATCH" --eval.async_envs="$EVAL_ASYNC" \
+  --device="$DEVICE" \
+  --data_dir="$OUT/demos" --output_dir="$OUT/bench" --resume="$RESUME"
