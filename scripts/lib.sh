@@ -68,11 +68,51 @@ pip_install() {
     if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
         return 0
     fi
+    check_free_disk "$venv"
     log "installing into $venv: $* (LeRobot pulls a CUDA build of torch: a few minutes)"
-    if ! "$venv/bin/python" -m pip install "$@" > "$venv/pip-install.log" 2>&1; then
+    # --no-cache-dir: pip's cache would keep a second copy of the ~3.5 GB of torch/CUDA wheels.
+    if ! "$venv/bin/python" -m pip install --no-cache-dir "$@" > "$venv/pip-install.log" 2>&1; then
         tail -n 40 "$venv/pip-install.log" >&2
+        if grep -q "No space left on device" "$venv/pip-install.log"; then
+            echo "[${LOG_TAG:-setup}] error: the disk filled up during pip install into $venv:" \
+                 "$(free_disk_report "$venv"); free some space and run again" >&2
+        fi
         echo "[${LOG_TAG:-setup}] error: pip install failed; the whole log is $venv/pip-install.log" >&2
         return 1
     fi
     echo "$want" > "$stamp"
+}
+
+# What a fresh install takes (measured here: see DISK_NEEDED_MB) against what is free, in words.
+free_disk_report() {
+    local dir="$1" tmp="${TMPDIR:-/tmp}"
+    echo "$(df -Pm "$dir" | awk 'NR==2 {print $4}') MB free under $dir, $(df -Pm "$tmp" | awk 'NR==2 {print $4}') MB under $tmp"
+}
+
+# A fresh virtualenv with LeRobot and its CUDA build of torch peaks at about DISK_NEEDED_MB on disk (the venv
+# plus pip's downloaded wheels in $TMPDIR); say so before pip fails half-way.  A seeded venv (seed_torch_from)
+# needs far less, so this only warns.
+DISK_NEEDED_MB="${DISK_NEEDED_MB:-9000}"
+check_free_disk() {
+    local venv="$1" free
+    free=$(df -Pm "$venv" | awk 'NR==2 {print $4}')
+    if [ "$free" -lt "$DISK_NEEDED_MB" ]; then
+        echo "[${LOG_TAG:-setup}] warning: only $(free_disk_report "$venv"); a fresh install of LeRobot with" \
+             "torch peaks at about $DISK_NEEDED_MB MB" >&2
+    fi
+}
+
+# seed_torch_from SRC_VENV DST_VENV: hard-link torch, torchvision, triton and the NVIDIA/CUDA wheels (~5.4 GB,
+# the same releases in both LeRobot versions' installs) from SRC into the fresh DST (scripts/seed_venv.py), so
+# pip finds them installed and neither downloads nor copies them again.  Does nothing when SRC has no torch,
+# DST already has one, the Pythons differ, or the two are on different filesystems (pip then installs anew).
+seed_torch_from() {
+    local src dst linked
+    [ -x "$1/bin/python" ] && [ -x "$2/bin/python" ] || return 0
+    src=$("$1/bin/python" -c 'import sysconfig; print(sysconfig.get_path("purelib"))')
+    dst=$("$2/bin/python" -c 'import sysconfig; print(sysconfig.get_path("purelib"))')
+    [ "$(basename "$(dirname "$src")")" = "$(basename "$(dirname "$dst")")" ] || return 0  # same Python
+    [ -d "$src/torch" ] && [ ! -e "$dst/torch" ] || return 0
+    linked=$("$1/bin/python" scripts/seed_venv.py "$src" "$dst") || return 0
+    log "hard-linked from $1 (no second copy on disk): $linked"
 }
