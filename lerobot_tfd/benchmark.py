@@ -551,19 +551,20 @@ def _write_json(path: Path, data: dict) -> None:
 
 
 def episode_outcomes(info: dict, start_seed: int, n: int) -> tuple[list[int], list[bool]]:
-    """(env seeds, successes) of the episodes of one `eval_policy_all` result on one task. LeRobot seeds its
-    episodes `start_seed`, `start_seed + 1`, ...; 0.7 also reports each episode's seed, which is checked."""
-    (task,) = info["per_task"]
-    metrics = task["metrics"]
-    successes = [bool(x) for x in metrics["successes"]]
+    """(env seeds, successes) of the `n` episodes of one `eval_policy_all` result on one task, seeded
+    `start_seed`, `start_seed + 1`, ... (`comparison.lerobot_eval_outcomes` checks the seeds LeRobot 0.7
+    reports); fewer or more episodes than asked for is an error, never a silently unpaired evaluation."""
+    from lerobot_tfd.comparison import lerobot_eval_outcomes
+
+    (_task,) = info["per_task"]
+    outcomes = lerobot_eval_outcomes(info, start_seed)
     seeds = list(range(start_seed, start_seed + n))
-    reported = [int(ep["seed"]) for ep in metrics.get("per_episode", []) if ep.get("seed") is not None]
-    if len(successes) != n or (reported and reported != seeds):
+    if list(outcomes) != seeds:
         raise RuntimeError(
-            f"LeRobot's eval loop returned {len(successes)} episodes with seeds {reported[:5]}..., expected {n} "
-            f"episodes on env seeds {start_seed}..{start_seed + n - 1}"
+            f"LeRobot's eval loop returned {len(outcomes)} episodes, expected {n} on env seeds "
+            f"{start_seed}..{start_seed + n - 1}"
         )
-    return seeds, successes
+    return seeds, [outcomes[s] for s in seeds]
 
 
 def evaluate(cfg: BenchmarkConfig, run: Trainee, envs: Any, n_episodes: int, start_seed: int) -> dict:
@@ -915,12 +916,13 @@ def run_record(
 
 
 def _runs_of(cfg: BenchmarkConfig, out: Path, task: str, view: str) -> list[dict]:
-    """Every encoder and seed on (task, view), sharing one set of evaluation envs."""
+    """Every encoder and seed on (task, view), sharing one set of evaluation envs. Seed by seed, every encoder
+    within a seed, so a run stopped part-way leaves whole paired groups for `--table_only`."""
     env_cfg, envs = make_eval_envs(cfg, task, view)
     runs = []
     try:
-        for encoder, label in zip(cfg.encoders, cfg.labels, strict=True):
-            for seed in cfg.seeds:
+        for seed in cfg.seeds:
+            for encoder, label in zip(cfg.encoders, cfg.labels, strict=True):
                 run_dir = run_dir_of(out, label, task, view, seed)
                 run_dir.mkdir(parents=True, exist_ok=True)
                 state = run_one(cfg, encoder, label, task, view, seed, envs, env_cfg, run_dir)

@@ -19,7 +19,8 @@ set -euo pipefail
 HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 BIN="${BIN:-$HERE/.venv/bin}"
 OUT="${OUT:-$HERE/outputs/paper_claim}"
-TASKS="${TASKS:-[\"drawer-open-v3\", \"button-press-topdown-v3\", \"hammer-v3\"]}"
+# drawer-open last: the ImageNet base alone reached 96 % on it (50 episodes, seed 0), a ceiling.
+TASKS="${TASKS:-[\"button-press-topdown-v3\", \"hammer-v3\", \"drawer-open-v3\"]}"
 VIEW="${VIEW:-left}"
 SEEDS="${SEEDS:-[0, 1, 2]}"
 IMAGE_SIZE="${IMAGE_SIZE:-112}"

@@ -147,6 +147,24 @@ def test_policies_on_the_same_seeds_see_the_same_start_states(tmp_path, monkeypa
     assert not np.array_equal(seeded["base"][0][2], seeded["base"][1][2])  # another seed, another start state
 
 
+def test_episode_outcomes_refuse_missing_extra_or_reseeded_episodes():
+    """One evaluation's outcomes are the episodes asked for, on the seeds asked for, or an error."""
+    from lerobot_tfd.comparison import UnpairedError
+
+    def info(successes, seeds=None):
+        per_episode = [{"seed": s} for s in seeds] if seeds is not None else []
+        return {"per_task": [{"metrics": {"successes": successes, "per_episode": per_episode}}]}
+
+    assert bench.episode_outcomes(info([1, 0, 1]), 7, 3) == ([7, 8, 9], [True, False, True])
+    assert bench.episode_outcomes(info([0, 1], [7, 8]), 7, 2) == ([7, 8], [False, True])
+    with pytest.raises(RuntimeError, match="returned 2 episodes, expected 3 on env seeds 7..9"):
+        bench.episode_outcomes(info([1, 0]), 7, 3)
+    with pytest.raises(RuntimeError, match="returned 3 episodes, expected 2"):
+        bench.episode_outcomes(info([1, 0, 1]), 7, 2)
+    with pytest.raises(UnpairedError, match="env seeds \\[8, 9\\]"):
+        bench.episode_outcomes(info([1, 0], [8, 9]), 7, 2)
+
+
 def _dataset(cfg: BenchmarkConfig):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 

@@ -164,6 +164,7 @@ class SuiteEnv(gym.Env):
         self.action_space = spaces.Box(-1.0, 1.0, (self.action_dim,), dtype=np.float32)
         self._sim: Any = None
         self._renderer: mw.CameraRenderer | None = None
+        self._frame: np.ndarray | None = None  # the last observation's image, which `render` hands out again
         self._t = 0
         self._hits = 0
 
@@ -205,10 +206,8 @@ class SuiteEnv(gym.Env):
             self._sim, self._renderer = self._build()
 
     def _obs(self, raw: Any) -> dict:
-        return {
-            "pixels": self._renderer.render(self.camera),
-            "agent_pos": self._proprio(raw).astype(np.float32),
-        }
+        self._frame = self._renderer.render(self.camera)
+        return {"pixels": self._frame, "agent_pos": self._proprio(raw).astype(np.float32)}
 
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
         super().reset(seed=seed)
@@ -231,6 +230,11 @@ class SuiteEnv(gym.Env):
         return self._obs(raw), float(reward), False, truncated, info
 
     def render(self) -> np.ndarray:
+        """The image of the current state: the last observation's (a copy), which shows this very state --
+        LeRobot's eval loop calls `render` after every step of the episodes it films, and rendering again would
+        double the cost of those steps. Before the first reset, a fresh render."""
+        if self._frame is not None:
+            return self._frame.copy()
         self._ensure()
         return self._renderer.render(self.camera)
 
@@ -240,6 +244,7 @@ class SuiteEnv(gym.Env):
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+        self._frame = None
         if self._sim is not None:
             self._close_sim()
         self._sim = None

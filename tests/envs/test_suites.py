@@ -39,8 +39,15 @@ def test_gymnasium_env_checker_and_lerobot_contract(name):
         assert obs["agent_pos"].shape == (env.proprio_dim,) and info == {"is_success": False}
         assert env._max_episode_steps == {"metaworld": 500, "kitchen": 50, "pen": 100, "relocate": 200}[name]
         assert isinstance(env.task_description, str) and env.task_description
-        _, _, terminated, truncated, info = env.step(env.action_space.sample())
+        assert np.array_equal(env.render(), obs["pixels"])
+        stepped, _, terminated, truncated, info = env.step(env.action_space.sample())
         assert "is_success" in info and not terminated and not truncated
+        renders = []
+        real_render = env._renderer.render
+        env._renderer.render = lambda *a: renders.append(a) or real_render(*a)
+        frame = env.render()  # the step's own frame, not a second render
+        assert renders == [] and np.array_equal(frame, stepped["pixels"]) and frame is not stepped["pixels"]
+        env._renderer.render = real_render
         again, _ = env.reset(seed=3)
         assert np.array_equal(again["pixels"], obs["pixels"])  # seeded resets are reproducible
     finally:
