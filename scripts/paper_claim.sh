@@ -19,8 +19,9 @@ set -euo pipefail
 HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 BIN="${BIN:-$HERE/.venv/bin}"
 OUT="${OUT:-$HERE/outputs/paper_claim}"
-# drawer-open last: the ImageNet base alone reached 96 % on it (50 episodes, seed 0), a ceiling.
-TASKS="${TASKS:-[\"button-press-topdown-v3\", \"hammer-v3\", \"drawer-open-v3\"]}"
+# hammer first: the ImageNet base alone is near the ceiling on the other two (drawer-open 96 % of 50 episodes
+# at step 5000, button-press-topdown 100 % of 10 at step 2500; seed 0), where no gain can show.
+TASKS="${TASKS:-[\"hammer-v3\", \"button-press-topdown-v3\", \"drawer-open-v3\"]}"
 VIEW="${VIEW:-left}"
 SEEDS="${SEEDS:-[0, 1, 2]}"
 IMAGE_SIZE="${IMAGE_SIZE:-112}"
