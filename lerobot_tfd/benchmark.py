@@ -612,13 +612,13 @@ def summarize(evals: list[dict]) -> dict:
     return {"max": max(successes), "last3": float(np.mean(successes[-3:]))}
 
 
-def ci95(values: list[float]) -> tuple[float, float]:
-    """Mean and half-width of the 95 % Student-t interval (0 for a single value)."""
+def ci95(values: list[float]) -> tuple[float, float | None]:
+    """Mean and half-width of the 95 % Student-t interval (None for a single value: no interval exists)."""
     from scipy import stats
 
     arr = np.asarray(values, dtype=float)
     if arr.size < 2:
-        return float(arr.mean()), 0.0
+        return float(arr.mean()), None
     return float(arr.mean()), float(stats.t.ppf(0.975, arr.size - 1) * arr.std(ddof=1) / math.sqrt(arr.size))
 
 
@@ -642,6 +642,7 @@ def build_table(cfg: BenchmarkConfig, runs: list[dict]) -> tuple[dict, dict, str
                 "last3_mean": mean,
                 "last3_ci95": half,
                 "runs": len(sel),
+                "seeds": len(seed_means),
             }
     head = "| encoder | " + " | ".join(cfg.tasks) + " | average |"
     sep = "|---" * (len(cfg.tasks) + 2) + "|"
@@ -672,8 +673,7 @@ def build_table(cfg: BenchmarkConfig, runs: list[dict]) -> tuple[dict, dict, str
         lines.append(
             f"| {label} | "
             + " | ".join(
-                f"{row[t]['last3_mean']:.1f} +- {row[t]['last3_ci95']:.1f}" if t in row else "-"
-                for t in cfg.tasks + ["average"]
+                _mean_ci(row[t]) if t in row else "-" for t in cfg.tasks + ["average"]
             )
             + " |"
         )
@@ -681,6 +681,12 @@ def build_table(cfg: BenchmarkConfig, runs: list[dict]) -> tuple[dict, dict, str
     if paired:
         lines += _paired_lines(cfg, paired)
     return table, paired, "\n".join(lines) + "\n"
+
+
+def _mean_ci(cell: dict) -> str:
+    if cell["last3_ci95"] is None:
+        return f"{cell['last3_mean']:.1f} (1 seed: no interval)"
+    return f"{cell['last3_mean']:.1f} +- {cell['last3_ci95']:.1f}"
 
 
 def paired_comparisons(cfg: BenchmarkConfig, runs: list[dict]) -> dict:
@@ -763,9 +769,14 @@ def _paired_lines(cfg: BenchmarkConfig, paired: dict) -> list[str]:
         need = ", ".join(
             f"{s} seeds x {n if n is not None else 'no N'}" for s, n in pw["episodes_per_seed_needed"].items()
         )
+        between = (
+            f"between seeds {pw['seed']:.4f} (measured over {pw['seeds_measured']} seeds)"
+            if pw["seeds_measured"] > 1
+            else "between seeds not measurable from 1 seed (taken as 0, so the numbers are lower bounds)"
+        )
         lines.append(
-            f"  - power: variance of a paired episode difference {pw['episode']:.3f}, between seeds {pw['seed']:.4f} "
-            f"(measured); a true {100 * pw['delta']:.0f}-point difference needs, at 80 % power and 5 % two-sided, "
+            f"  - power: variance of a paired episode difference {pw['episode']:.3f}, {between}; a true "
+            f"{100 * pw['delta']:.0f}-point difference needs, at 80 % power and 5 % two-sided, "
             f"episodes per seed: {need}"
         )
     return lines

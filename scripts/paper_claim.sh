@@ -14,7 +14,9 @@
 #      differences against the base (hierarchical bootstrap over seeds and episodes), >= 50 paired episodes
 #      per run at the final evaluation.
 # Knobs (environment): OUT, FHO_ROOT, TASKS (JSON list), VIEW, SEEDS (JSON list), IMAGE_SIZE, FT_STEPS,
-# BC_STEPS, EVAL_EVERY, EVAL_EPISODES, FINAL_EPISODES, EVAL_BATCH, EVAL_ASYNC, DEVICE; STOP_AFTER=encoders stops after 2.
+# BC_STEPS, EVAL_EVERY, EVAL_EPISODES, FINAL_EPISODES, EVAL_BATCH, EVAL_ASYNC, DEVICE; STOP_AFTER=encoders stops after 2;
+# TABLE_ONLY=true writes bench/results_so_far.md from the (task, seed) groups every encoder has finished (while
+# the run goes on, or after a stop) and trains nothing.
 set -euo pipefail
 HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 BIN="${BIN:-$HERE/.venv/bin}"
@@ -35,11 +37,12 @@ EVAL_ASYNC="${EVAL_ASYNC:-true}"  # async envs: 5.95 vs 5.51 episodes/min at bat
 DEVICE="${DEVICE:-cpu}"
 BASE=imagenet-efficientnet-lite0
 export MUJOCO_GL="${MUJOCO_GL:-osmesa}" HF_HUB_OFFLINE=1
+TABLE_ONLY="${TABLE_ONLY:-false}"
 mkdir -p "$OUT"
 
 # 1. the fine-tuning clips
 FHO="${FHO_ROOT:-$OUT/sim_fho}"
-if [[ -z "${FHO_ROOT:-}" && ! -f "$FHO/meta.json" ]]; then
+if [[ "$TABLE_ONLY" != true && -z "${FHO_ROOT:-}" && ! -f "$FHO/meta.json" ]]; then
   "$BIN/lerobot-tfd-synth" --out="$FHO" --overwrite=true --seed=0 --image_size="$IMAGE_SIZE" --window=32 \
     --tasks='["drawer-open-v3", "button-press-topdown-v3", "door-open-v3", "window-open-v3"]' \
     --train_rollouts=4 --val_rollouts=2 --train_perturbed=1 --val_perturbed=1
@@ -48,7 +51,7 @@ fi
 # 2. the two fine-tuned encoders
 for TASK in all time; do
   FT="$OUT/tfd_$TASK"
-  [[ -f "$FT/train_summary.json" ]] && continue
+  [[ -f "$FT/train_summary.json" || "$TABLE_ONLY" == true ]] && continue
   RESUME=false; [[ -d "$FT/checkpoints/last" ]] && RESUME=true
   [[ "$RESUME" == false && -e "$FT" ]] && rm -rf "$FT"
   "$BIN/lerobot-tfd-train" --encoder="$BASE" --decoder.tasks="$TASK" --decoder.num_frames=8 \
@@ -60,7 +63,7 @@ done
 
 # 3. the comparison
 RESUME=false; [[ -f "$OUT/bench/benchmark_config.json" ]] && RESUME=true
-"$BIN/lerobot-tfd-benchmark" \
+"$BIN/lerobot-tfd-benchmark" --table_only="$TABLE_ONLY" \
   --encoders="[\"$BASE\", \"$OUT/tfd_all/encoder\", \"$OUT/tfd_time/encoder\"]" \
   --labels='["imagenet", "imagenet+tfd(all)", "imagenet+tfd(time)"]' \
   --suite=metaworld --tasks="$TASKS" --views="[\"$VIEW\"]" --seeds="$SEEDS" --image_size="$IMAGE_SIZE" \

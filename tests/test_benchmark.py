@@ -217,7 +217,7 @@ def test_table_statistics():
     assert row["last3_mean"] == pytest.approx((140 / 3 + 20 + 20) / 3)  # ... the last-3 mean less so
     mean, half = ci95([140 / 3, 20, 20])
     assert row["last3_ci95"] == pytest.approx(half) and half > 0
-    assert ci95([5.0]) == (5.0, 0.0)
+    assert ci95([5.0]) == (5.0, None)  # one seed: no interval, not a zero-width one
 
 
 def test_bad_benchmark_configs():
