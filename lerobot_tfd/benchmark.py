@@ -672,9 +672,7 @@ def build_table(cfg: BenchmarkConfig, runs: list[dict]) -> tuple[dict, dict, str
     for label, row in table.items():
         lines.append(
             f"| {label} | "
-            + " | ".join(
-                _mean_ci(row[t]) if t in row else "-" for t in cfg.tasks + ["average"]
-            )
+            + " | ".join(_mean_ci(row[t]) if t in row else "-" for t in cfg.tasks + ["average"])
             + " |"
         )
     paired = paired_comparisons(cfg, runs)

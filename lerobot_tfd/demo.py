@@ -68,9 +68,9 @@ BUDGETS: dict[str, dict] = {
                   "train_rollouts": 4, "val_rollouts": 2, "train_perturbed": 1, "val_perturbed": 1,
                   "image_size": 112, "window": 32},
         "finetune": {"image_size": 112, "num_frames": 8, "steps": 250, "batch_size": 4, "lr": 1e-4, "log_freq": 25},
-        "record": {"n_episodes": 10, "image_size": 112, "steps_after_success": 500},
+        "record": {"n_episodes": 10, "image_size": 112, "max_steps": 200, "steps_after_success": 200},
         "bc": {"steps": 1000, "batch_size": 32, "log_freq": 100},
-        "eval": {"n_episodes": 30, "batch_size": 10, "episode_length": None},
+        "eval": {"n_episodes": 30, "batch_size": 10, "episode_length": 200},
         "analysis": {"tasks": ["drawer-open-v3", "button-press-topdown-v3", "door-open-v3", "window-open-v3"],
                      "episodes_per_task": 2, "max_frames": 200, "n_boot": 2000},
         "disk_gb": 1.5,
@@ -241,9 +241,12 @@ def finetune_steps(cfg: DemoConfig, b: dict, out: Path) -> list[Step]:
 
 def record_steps(cfg: DemoConfig, b: dict, out: Path) -> list[Step]:
     """`lerobot-tfd-record`: MetaWorld expert demonstrations of the policy's task as a LeRobotDataset. As in R3M's
-    protocol the expert's episodes run the whole 500 steps (not ending at success): evaluation scores success
+    protocol the expert's episodes run the whole episode (not ending at success): evaluation scores success
     at the final step, and a policy that never saw the expert hold the goal drifts off it (measured here: 0 / 30
-    final-step successes after demonstrations cut 20 steps after success, 3 / 10 with whole episodes)."""
+    final-step successes after demonstrations cut 20 steps after success, 3 / 10 with whole episodes). The
+    default budget's episodes are 200 steps, for the demonstrations and the evaluation alike (`max_steps` =
+    `episode_length`), not MetaWorld's 500: the drawer-open expert succeeds well before step 200, and the two
+    evaluations of 30 whole 500-step episodes were 514 of the 1175 s the demo took with them."""
     r, demos = b["record"], out / "demos"
     argv = [
         _bin("lerobot-tfd-record"),
@@ -251,6 +254,7 @@ def record_steps(cfg: DemoConfig, b: dict, out: Path) -> list[Step]:
         *flags(
             image_size=r["image_size"],
             render="fast",
+            max_steps=r.get("max_steps"),
             steps_after_success=r["steps_after_success"],
             seed=cfg.seed,
         ),

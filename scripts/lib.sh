@@ -83,10 +83,15 @@ pip_install() {
     echo "$want" > "$stamp"
 }
 
+# Megabytes free on the filesystem that holds DIR.
+free_mb() {
+    df -Pm "$1" | awk 'NR==2 {print $4}'
+}
+
 # What a fresh install takes (measured here: see DISK_NEEDED_MB) against what is free, in words.
 free_disk_report() {
     local dir="$1" tmp="${TMPDIR:-/tmp}"
-    echo "$(df -Pm "$dir" | awk 'NR==2 {print $4}') MB free under $dir, $(df -Pm "$tmp" | awk 'NR==2 {print $4}') MB under $tmp"
+    echo "$(free_mb "$dir") MB free under $dir, $(free_mb "$tmp") MB under $tmp"
 }
 
 # A fresh virtualenv with LeRobot and its CUDA build of torch peaks at about DISK_NEEDED_MB on disk (the venv
@@ -95,7 +100,7 @@ free_disk_report() {
 DISK_NEEDED_MB="${DISK_NEEDED_MB:-9000}"
 check_free_disk() {
     local venv="$1" free
-    free=$(df -Pm "$venv" | awk 'NR==2 {print $4}')
+    free=$(free_mb "$venv")
     if [ "$free" -lt "$DISK_NEEDED_MB" ]; then
         echo "[${LOG_TAG:-setup}] warning: only $(free_disk_report "$venv"); a fresh install of LeRobot with" \
              "torch peaks at about $DISK_NEEDED_MB MB" >&2

@@ -1,6 +1,7 @@
 """The CLI sequence users run, as real subprocesses: record demos, `lerobot-train --policy.type=tfd_bc`,
-reload the checkpoint, `lerobot-eval --env.type=metaworld` for one episode (LeRobot's MetaWorld env always
-runs 500 steps: about 2.5 minutes here, so this is the one full eval episode of the suite)."""
+reload the checkpoint, `lerobot-eval --env.type=metaworld` for one episode. LeRobot's MetaWorld env runs 500
+steps at 480x480 (about 1.5-2.5 minutes here); on LeRobot 0.7 the episode is capped with the eval loop's own
+`--eval.max_episode_steps` (meant for such checks), on 0.6 it runs whole."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from lerobot_tfd.compat import offline_train_flags
+from lerobot_tfd.compat import LEROBOT_07, offline_train_flags
 
 BIN = Path(sys.executable).parent
 pytestmark = pytest.mark.slow
@@ -91,6 +92,7 @@ def test_record_train_reload_eval(tmp_path):
             "--env.task=drawer-open-v3",
             "--eval.n_episodes=1",
             "--eval.batch_size=1",
+            *(["--eval.max_episode_steps=100"] if LEROBOT_07 else []),
             f"--output_dir={eval_dir}",
         ],
         tmp_path,

@@ -101,8 +101,8 @@ def test_tiny_demo_end_to_end(tmp_path):
     # ... and refuses otherwise
     refused = _demo(f"--output_dir={out}", "--budget=tiny")
     assert refused.returncode != 0 and "holds a demo run already" in refused.stderr
-    other = _demo(f"--output_dir={out}", "--budget=tiny", "--resume=true", "--seed=1")
-    assert other.returncode != 0 and "seed: saved 0, now 1" in other.stderr
+    with pytest.raises(DemoError, match="seed: saved 0, now 1"):  # in-process: one CLI start fewer
+        run_demo(DemoConfig(output_dir=str(out), budget="tiny", resume=True, seed=1), echo=False)
 
 
 def test_failing_step_names_its_log_and_rerun_command(tmp_path):
@@ -152,3 +152,16 @@ def test_plan_uses_the_real_clis_with_one_seed(tmp_path):
     assert "--env.type=tfd_metaworld" in by_name["eval_base"] and "--seed=100007" in by_name["eval_base"]
     with pytest.raises(ValueError, match="unknown `steps`"):
         DemoConfig(steps=["nope"])
+
+
+def test_default_budget_evaluates_episodes_as_long_as_its_demonstrations(tmp_path):
+    """The default budget shortens MetaWorld's 500-step episodes to 200, for the demonstrations and the
+    evaluation alike: a policy scored at the final step of a longer episode than it ever saw would drift."""
+    by_name = {s.name: s.argv for s in plan(DemoConfig(output_dir=str(tmp_path), budget="default"))}
+    assert "--max_steps=200" in by_name["record"] and "--steps_after_success=200" in by_name["record"]
+    for label in ("base", "tfd"):
+        assert "--env.episode_length=200" in by_name[f"eval_{label}"]
+        assert "--eval.n_episodes=30" in by_name[f"eval_{label}"]
+    full = {s.name: s.argv for s in plan(DemoConfig(output_dir=str(tmp_path / "f"), budget="full"))}
+    assert not any(a.startswith("--max_steps") for a in full["record"])  # the protocol's 500 steps
+    assert not any(a.startswith("--env.episode_length") for a in full["eval_base"])
