@@ -182,6 +182,14 @@ def main() -> None:
         print(f"  {name}: {ratio:.1f}x faster than LeRobot's env with the same policy (target >= 6x: "
               f"{'met' if ratio >= 6 else 'MISSED'}); other {other:.0f} % of a step (target <= 25 %: "
               f"{'met' if other <= 25 else 'MISSED'})")  # fmt: skip
+        # what the env side can reach at all: the policy's own step time bounds the ratio, whatever the env costs
+        lr_row = rows["LeRobot metaworld (480 px, full)" if name == "after" else "LeRobot metaworld + bf16"]
+        no_policy = (lr_row["step_ms"] - lr_row["parts_ms"]["policy"]) / (
+            ours["step_ms"] - ours["parts_ms"]["policy"]
+        )
+        print(f"    the policy's share: {ours['parts_ms']['policy']:.1f} ms a step, so no env can be more than "
+              f"{lr_row['step_ms'] / ours['parts_ms']['policy']:.1f}x faster than LeRobot's with it; everything but "
+              f"the policy (physics + render + other): {no_policy:.1f}x faster than LeRobot's")  # fmt: skip
     before = rows["tfd_metaworld before"]["seconds"]
     print(f"  before -> after: {before / rows['tfd_metaworld after']['seconds']:.2f}x; LeRobot's env / before: "
           f"{lr / before:.1f}x")  # fmt: skip

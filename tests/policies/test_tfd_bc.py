@@ -214,6 +214,44 @@ def test_select_action_and_chunks():
     torch.testing.assert_close(policy.select_action(obs), chunk[:, 0])
 
 
+def test_eval_autocast_casts_the_weights_once_with_autocasts_numbers():
+    policy = TFDBCPolicy(make_config(eval_autocast="bfloat16")).eval()
+    keys = set(policy.state_dict())
+    obs = {k: v[:2] for k, v in make_batch().items() if k.startswith("observation")}
+
+    def plain_autocast() -> torch.Tensor:  # autocast over the float32 encoder, casting weights every call
+        policy._encoder_layout(torch.channels_last)
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+            return policy.predict_action_chunk(obs)[:, 0].float()
+
+    expected = plain_autocast()
+    policy._encoder_layout(torch.contiguous_format)
+    with torch.inference_mode():  # as LeRobot's rollout selects actions (and the layout changes in it)
+        action = policy.select_action(obs)
+    assert torch.equal(action, expected)
+    assert action.dtype == torch.float32 and not policy._autocasting
+    assert not any(p.is_inference() for p in policy.encoder.parameters())  # still trainable, versioned
+    lowp = policy.__dict__["_lowp_encoder"][1]
+    convs = [m for m in lowp.modules() if isinstance(m, nn.Conv2d)]
+    assert convs and all(m.weight.dtype == torch.bfloat16 for m in convs)
+    assert all(p.dtype == torch.float32 for p in policy.encoder.parameters())  # the policy's own: untouched
+    assert set(policy.state_dict()) == keys  # the copy is no submodule: never saved
+    policy.reset()
+    policy.select_action(obs)
+    assert policy.__dict__["_lowp_encoder"][1] is lowp  # made once
+    with torch.no_grad():  # the weights change (as load_state_dict changes them): a new copy, new actions
+        next(policy.encoder.parameters()).mul_(0.5)
+    expected = plain_autocast()
+    policy.reset()
+    with torch.inference_mode():
+        action = policy.select_action(obs)
+    assert policy.__dict__["_lowp_encoder"][1] is not lowp and torch.equal(action, expected)
+    full = TFDBCPolicy(make_config()).eval()  # no eval_autocast: no copy
+    full.load_state_dict(policy.state_dict())
+    full.select_action(obs)
+    assert full.__dict__["_lowp_encoder"] is None
+
+
 def test_other_camera_size_is_resized_with_one_warning(caplog):
     policy = TFDBCPolicy(make_config())
     with caplog.at_level(logging.WARNING):
