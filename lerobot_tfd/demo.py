@@ -1,6 +1,6 @@
 """`lerobot-tfd-demo`: the whole paper pipeline from nothing, with a report.
 
-    lerobot-tfd-demo --output_dir=outputs/tfd_demo                  # ~20 min on a 2-core CPU
+    lerobot-tfd-demo --output_dir=outputs/tfd_demo                  # ~12 min on a 2-core CPU
     lerobot-tfd-demo --output_dir=outputs/tfd_demo --resume=true     # continue after a failure or Ctrl-C
     lerobot-tfd-demo --output_dir=/data/tfd_full --budget=full --fho_root=/data/ego4d/v2   # paper scale
 
@@ -50,7 +50,7 @@ from lerobot_tfd.rundir import atomic_write_text, check_same_settings
 
 logger = logging.getLogger("lerobot_tfd.demo")
 
-# Per budget: what each step runs. `tiny` is for the tests; `default` takes 19.6 min on a 2-core CPU (measured);
+# Per budget: what each step runs. `tiny` is for the tests; `default` takes 11.3 min on a 2-core CPU (measured);
 # `full` is the paper's scale (a GPU, and real Ego4D FHO through --fho_root).
 BUDGETS: dict[str, dict] = {
     "tiny": {
@@ -107,7 +107,7 @@ class DemoConfig:
 
     Args:
         output_dir: where every step writes (must be empty or a previous demo with the same settings).
-        budget: `tiny` (tests), `default` (~20 min on a 2-core CPU) or `full` (paper scale, GPU).
+        budget: `tiny` (tests), `default` (~12 min on a 2-core CPU) or `full` (paper scale, GPU).
         task: the MetaWorld task of the policy (demonstrations and evaluation); camera: its view.
         seed: one seed for every step (data, fine-tuning, BC training).
         fho_root: real Ego4D FHO (annotations + clips) to fine-tune on instead of simulated clips.
