@@ -231,21 +231,29 @@ def test_eval_autocast_casts_the_weights_once_with_autocasts_numbers():
     assert torch.equal(action, expected)
     assert action.dtype == torch.float32 and not policy._autocasting
     assert not any(p.is_inference() for p in policy.encoder.parameters())  # still trainable, versioned
-    lowp = policy.__dict__["_lowp_encoder"][1]
+    lowp = policy.__dict__["_lowp_encoder"]["module"]
     convs = [m for m in lowp.modules() if isinstance(m, nn.Conv2d)]
     assert convs and all(m.weight.dtype == torch.bfloat16 for m in convs)
     assert all(p.dtype == torch.float32 for p in policy.encoder.parameters())  # the policy's own: untouched
     assert set(policy.state_dict()) == keys  # the copy is no submodule: never saved
-    policy.reset()
-    policy.select_action(obs)
-    assert policy.__dict__["_lowp_encoder"][1] is lowp  # made once
-    with torch.no_grad():  # the weights change (as load_state_dict changes them): a new copy, new actions
-        next(policy.encoder.parameters()).mul_(0.5)
+    with torch.inference_mode():
+        assert torch.equal(policy.select_action(obs), expected)
+    assert policy.__dict__["_lowp_encoder"]["module"] is lowp  # made once per episode
+    with torch.no_grad():  # the weights change in place (as load_state_dict changes them), mid-episode:
+        next(policy.encoder.parameters()).mul_(0.5)  # a new copy, new actions
     expected = plain_autocast()
-    policy.reset()
     with torch.inference_mode():
         action = policy.select_action(obs)
-    assert policy.__dict__["_lowp_encoder"][1] is not lowp and torch.equal(action, expected)
+    assert policy.__dict__["_lowp_encoder"]["module"] is not lowp and torch.equal(action, expected)
+    lowp = policy.__dict__["_lowp_encoder"]["module"]
+    with torch.no_grad():  # a write through `.data` moves no version counter: seen at the next episode
+        next(policy.encoder.parameters()).data.mul_(2.0)
+    expected = plain_autocast()
+    policy.reset()
+    assert policy.__dict__["_lowp_encoder"] is None
+    with torch.inference_mode():
+        assert torch.equal(policy.select_action(obs), expected)
+    assert policy.__dict__["_lowp_encoder"]["module"] is not lowp
     full = TFDBCPolicy(make_config()).eval()  # no eval_autocast: no copy
     full.load_state_dict(policy.state_dict())
     full.select_action(obs)

@@ -286,7 +286,6 @@ class TFDBCPolicy(PreTrainedPolicy):
         self._checked_views: set[tuple] = set()
         self._batch_hits = self._batch_lookups = 0
         self._autocasting = False  # inside select_action's `eval_autocast` context
-        self.__dict__["_lowp_encoder"] = None  # (key, copy): not a submodule, so never in the state dict
         self.reset()
         dtype = getattr(
             config, "dtype", None
@@ -371,7 +370,9 @@ class TFDBCPolicy(PreTrainedPolicy):
         ]
 
     def reset(self) -> None:
+        """A new episode: an empty action queue, and the `eval_autocast` copy of the encoder made afresh."""
         self._action_queue: deque[Tensor] = deque([], maxlen=self.config.n_action_steps)
+        self.__dict__["_lowp_encoder"] = None  # not a submodule, so never in the state dict
 
     # ------------------------------------------------------------------------------------------ features
     @property
@@ -415,16 +416,23 @@ class TFDBCPolicy(PreTrainedPolicy):
         """The encoder `select_action` runs under `eval_autocast`: a copy whose convolution and linear weights
         are stored in the autocast dtype already. Autocast casts those weights on every call (at batch 1 on a
         CPU, about a third of the encoder's time: 11.4 -> 8.2 ms for a ResNet-18 at 224 px here); the cast
-        is deterministic, so the copy gives autocast's numbers exactly. Made on first use and again whenever
-        the encoder's weights or memory layout change (a tensor's version counter moves on every in-place
-        write, `load_state_dict` included)."""
+        is deterministic, so the copy gives autocast's numbers exactly. Made afresh at every `reset()` (each
+        episode), and within an episode again whenever the encoder's memory layout, its tensors or their
+        contents change (a tensor's version counter moves on every in-place write, `load_state_dict`
+        included; a write through `.data` moves none and is seen at the next `reset()`)."""
         tensors = [*self.encoder.parameters(), *self.encoder.buffers()]
         if any(t.is_inference() for t in tensors):  # weights made under inference mode have no version
             return self.encoder  # counter to tell a change by: plain autocast, casting on every call
-        key = (getattr(self, "_layout", None), tuple((id(t), t._version) for t in tensors))
+        layout, versions = getattr(self, "_layout", None), [t._version for t in tensors]
         cached = self.__dict__["_lowp_encoder"]
-        if cached is not None and cached[0] == key:
-            return cached[1]
+        if (
+            cached is not None
+            and cached["layout"] == layout
+            and cached["versions"] == versions
+            and len(cached["tensors"]) == len(tensors)
+            and all(a is b for a, b in zip(cached["tensors"], tensors, strict=True))
+        ):
+            return cached["module"]
         dtype = getattr(torch, self.config.eval_autocast)
         with torch.inference_mode(False):
             lowp = copy.deepcopy(self.encoder)
@@ -433,7 +441,13 @@ class TFDBCPolicy(PreTrainedPolicy):
                     for name, param in module.named_parameters(recurse=False):
                         if param.is_floating_point():
                             setattr(module, name, nn.Parameter(param.detach().to(dtype), requires_grad=False))
-        self.__dict__["_lowp_encoder"] = (key, lowp)
+        # the tensors themselves are held, not their ids: a freed tensor's id can come back on a new one
+        self.__dict__["_lowp_encoder"] = {
+            "layout": layout,
+            "versions": versions,
+            "tensors": tensors,
+            "module": lowp,
+        }
         return lowp
 
     def _embed_camera(self, key: str, images: Tensor, index: Tensor | None) -> Tensor:
