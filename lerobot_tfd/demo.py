@@ -50,7 +50,8 @@ from lerobot_tfd.rundir import atomic_write_text, check_same_settings
 
 logger = logging.getLogger("lerobot_tfd.demo")
 
-# Per budget: what each step runs. `tiny` is for the tests; `default` takes 11.3 min on a 2-core CPU (measured);
+# Per budget: what each step runs. The evaluation's envs step in worker processes (`async_envs`) where episodes
+# are long enough to repay starting them (measured: ~4 s a worker here), in this process for the tests' tiny ones. `tiny` is for the tests; `default` takes 11.3 min on a 2-core CPU (measured);
 # `full` is the paper's scale (a GPU, and real Ego4D FHO through --fho_root).
 BUDGETS: dict[str, dict] = {
     "tiny": {
@@ -59,7 +60,7 @@ BUDGETS: dict[str, dict] = {
         "finetune": {"image_size": 64, "num_frames": 4, "steps": 6, "batch_size": 2, "lr": 1e-4, "log_freq": 2},
         "record": {"n_episodes": 3, "image_size": 64, "steps_after_success": 20},
         "bc": {"steps": 30, "batch_size": 16, "log_freq": 10},
-        "eval": {"n_episodes": 2, "batch_size": 2, "episode_length": 20},
+        "eval": {"n_episodes": 2, "batch_size": 2, "episode_length": 20, "async_envs": False},
         "analysis": {"tasks": ["drawer-open-v3"], "episodes_per_task": 2, "max_frames": 40, "n_boot": 200},
         "disk_gb": 0.6,
     },
@@ -70,7 +71,7 @@ BUDGETS: dict[str, dict] = {
         "finetune": {"image_size": 112, "num_frames": 8, "steps": 250, "batch_size": 4, "lr": 1e-4, "log_freq": 25},
         "record": {"n_episodes": 10, "image_size": 112, "max_steps": 200, "steps_after_success": 200},
         "bc": {"steps": 1000, "batch_size": 32, "log_freq": 100},
-        "eval": {"n_episodes": 30, "batch_size": 10, "episode_length": 200},
+        "eval": {"n_episodes": 30, "batch_size": 10, "episode_length": 200, "async_envs": True},
         "analysis": {"tasks": ["drawer-open-v3", "button-press-topdown-v3", "door-open-v3", "window-open-v3"],
                      "episodes_per_task": 2, "max_frames": 200, "n_boot": 2000},
         "disk_gb": 1.5,
@@ -85,7 +86,7 @@ BUDGETS: dict[str, dict] = {
                      "save_freq": 1000},
         "record": {"n_episodes": 25, "image_size": 224, "steps_after_success": 500},
         "bc": {"steps": 20000, "batch_size": 32, "log_freq": 500},
-        "eval": {"n_episodes": 50, "batch_size": 10, "episode_length": None},
+        "eval": {"n_episodes": 50, "batch_size": 10, "episode_length": None, "async_envs": True},
         "analysis": {"tasks": ["drawer-open-v3", "button-press-topdown-v3", "door-open-v3", "window-open-v3"],
                      "episodes_per_task": 5, "max_frames": 1000, "n_boot": 2000},
         "disk_gb": 50.0,
@@ -330,7 +331,12 @@ def eval_steps(cfg: DemoConfig, b: dict, out: Path) -> list[Step]:
             *flags("policy", device=cfg.device),
             *flags("env", type="tfd_metaworld", task=cfg.task, camera=cfg.camera),
             *flags("env", image_size=b["record"]["image_size"], episode_length=ev["episode_length"] or None),
-            *flags("eval", n_episodes=ev["n_episodes"], batch_size=ev["batch_size"]),
+            *flags(
+                "eval",
+                n_episodes=ev["n_episodes"],
+                batch_size=ev["batch_size"],
+                use_async_envs=ev["async_envs"],
+            ),
             *flags(seed=EVAL_SEED + cfg.seed, output_dir=eval_dir),
         ]
         title = f"{_which(label)} policy in LeRobot's eval loop (lerobot-eval)"

@@ -162,6 +162,7 @@ def test_default_budget_evaluates_episodes_as_long_as_its_demonstrations(tmp_pat
     for label in ("base", "tfd"):
         assert "--env.episode_length=200" in by_name[f"eval_{label}"]
         assert "--eval.n_episodes=30" in by_name[f"eval_{label}"]
+        assert "--eval.use_async_envs=true" in by_name[f"eval_{label}"]  # the measured choice, stated
     full = {s.name: s.argv for s in plan(DemoConfig(output_dir=str(tmp_path / "f"), budget="full"))}
     assert not any(a.startswith("--max_steps") for a in full["record"])  # the protocol's 500 steps
     assert not any(a.startswith("--env.episode_length") for a in full["eval_base"])
