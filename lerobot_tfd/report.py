@@ -380,10 +380,13 @@ def _success_section(d: _Doc, src: Sources, headline: dict) -> None:
     d.table(
         ["policy", "successes", "success rate", "95% CI (Wilson; paired bootstrap for the difference)"], rows
     )
+    length = src.demo["budget"]["eval"].get("episode_length") or 500
+    shortened = "" if length == 500 else ", shortened from MetaWorld's 500 by the budget"
     d.p(
         f"Both policies ran on the same start states: environment seeds {src.demo['eval_seed']}.. (demonstrations "
-        f"use seeds from {src.settings['seed']}); success is MetaWorld's at the final step of each episode (R3M's "
-        "protocol, `tfd_metaworld`). Per-episode outcomes are in `report.json` (`episodes`)."
+        f"use seeds from {src.settings['seed']}); success is MetaWorld's at the final step of each {length}-step "
+        f"episode (R3M's protocol{shortened}, `tfd_metaworld`). Per-episode outcomes are in `report.json` "
+        "(`episodes`)."
     )
 
 

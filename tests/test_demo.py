@@ -72,6 +72,7 @@ def test_tiny_demo_end_to_end(tmp_path):
     lo, hi = p["ci95"]
     assert f"**{100 * p['diff']:+.1f} points, 95 % interval [{100 * lo:+.1f}, {100 * hi:+.1f}]**" in md
     assert p["sentence"] in md and "small-sample check" in md
+    assert "at the final step of each 20-step episode" in md  # the tiny budget's --env.episode_length
     for label in ("base", "tfd"):
         s = report["success"][label]
         assert f"| tfd_bc on {label} | {s['successes']} / {s['episodes']} | {s['rate']:.3f} |" in md
