@@ -58,8 +58,8 @@ class TFDBCConfig(PreTrainedConfig):
             unchanged.
         eval_autocast: `bfloat16` (or `float16` on CUDA) runs the encoder under autocast when selecting
             actions -- about 2x faster on CPUs with AMX / AVX-512-BF16 and on GPUs, at bf16 precision
-            (features within ~1e-2 relative of float32's). Its convolution and linear weights are cast once,
-            into an evaluation copy of the encoder (autocast's own numbers, without its per-call cast).
+            (features within ~1e-2 relative of float32's). Its convolution and linear weights are cast once an
+            episode, into an evaluation copy of the encoder (autocast's own numbers, without its per-call cast).
             Null (default): full precision.
         resolved_encoder: filled in when the policy is first built -- the architecture `encoder` resolved
             to, so a saved policy is rebuilt without the network or the original checkpoint.
