@@ -121,9 +121,16 @@ def lerobot_eval_outcomes(eval_info: Mapping, start_seed: int) -> dict[Hashable,
     return out
 
 
+def _exact(x: float) -> float:
+    """A mean of paired success differences is a fraction with a small denominator, but float sums leave dust
+    on it: three seeds at -10/50, +8/50 and +2/50 average to -2.3e-18, not 0, and an interval ending there
+    would read as excluding 0. Rounded to 12 decimals (far below any real difference), -0.0 made 0.0."""
+    return float(np.round(x, 12)) + 0.0
+
+
 def _percentile_interval(samples: np.ndarray, level: float) -> tuple[float, float]:
     lo, hi = np.quantile(samples, [(1 - level) / 2, 1 - (1 - level) / 2], method="inverted_cdf")
-    return float(lo), float(hi)
+    return _exact(lo), _exact(hi)
 
 
 def paired_bootstrap(
@@ -136,7 +143,7 @@ def paired_bootstrap(
         raise ValueError(f"need one or more paired episodes, got shape {d.shape}")
     rng = np.random.default_rng(seed)
     means = d[rng.integers(0, len(d), (n_boot, len(d)))].mean(axis=1)
-    return (float(d.mean()), *_percentile_interval(means, level))
+    return (_exact(d.mean()), *_percentile_interval(means, level))
 
 
 def hierarchical_bootstrap(
@@ -156,7 +163,7 @@ def hierarchical_bootstrap(
     for i in range(n_boot):
         picked = rng.integers(0, len(diffs), len(diffs))
         stats[i] = np.mean([diffs[k][rng.integers(0, len(diffs[k]), len(diffs[k]))].mean() for k in picked])
-    return (float(np.mean([d.mean() for d in diffs])), *_percentile_interval(stats, level))
+    return (_exact(np.mean([d.mean() for d in diffs])), *_percentile_interval(stats, level))
 
 
 def mcnemar_exact(a: Sequence[float], b: Sequence[float]) -> dict:

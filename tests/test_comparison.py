@@ -10,11 +10,13 @@ import pytest
 
 from lerobot_tfd.comparison import (
     UnpairedError,
+    _percentile_interval,
     compare,
     hierarchical_bootstrap,
     mcnemar_exact,
     pair_by_seed,
     paired_bootstrap,
+    reading,
     sample_size,
     variance_components,
 )
@@ -51,6 +53,27 @@ def test_bootstrap_interval_of_two_pairs_is_its_whole_support():
     # two seeds, one with no difference and one where b always wins: seed means {0, 1} -> [0, 1] around 0.5
     diff, lo, hi = hierarchical_bootstrap([([0, 0, 0], [0, 0, 0]), ([0, 0, 0], [1, 1, 1])], n_boot=20000)
     assert (diff, lo, hi) == (0.5, 0.0, 1.0)
+
+
+def test_a_difference_that_is_exactly_zero_is_not_float_dust():
+    # three seeds of 50 paired episodes: b loses 10, wins 8, wins 2 -> per-seed -0.2, +0.16, +0.04, mean exactly 0;
+    # summed in floats it is -2.3e-18, and an interval ending there read as "excludes 0"
+    def seed(k: int) -> tuple[list[int], list[int]]:
+        a, b = [0] * 50, [0] * 50
+        for i in range(abs(k)):
+            (a if k < 0 else b)[i] = 1
+        return a, b
+
+    pairs = [seed(-10), seed(8), seed(2)]
+    assert np.mean([np.mean(np.subtract(b, a)) for a, b in pairs]) != 0  # the dust this guards against
+    diff, lo, hi = hierarchical_bootstrap(pairs, n_boot=2000)
+    assert diff == 0.0 and math.copysign(1, diff) == 1 and lo < 0 < hi
+    # an interval whose upper end is that zero (as on button-press-topdown: [-12.0, -0.0] from -2.3e-18)
+    dust = np.mean([-10 / 50, 8 / 50, 2 / 50])
+    assert dust != 0
+    lo, hi = _percentile_interval(np.array([-0.2] * 90 + [dust] * 10), 0.95)
+    assert (lo, hi) == (-0.2, 0.0) and math.copysign(1, hi) == 1
+    assert reading(-0.18, lo, hi, "a", "b", 150).startswith("No difference shown")
 
 
 def test_hierarchical_is_wider_than_pooling_when_seeds_disagree():
