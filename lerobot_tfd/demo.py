@@ -45,14 +45,16 @@ from pathlib import Path
 from typing import Any
 
 from lerobot_tfd.compat import offline_train_flags
-from lerobot_tfd.report import write_report
+from lerobot_tfd.report import eval_episode_length, write_report
 from lerobot_tfd.rundir import atomic_write_text, check_same_settings
 
 logger = logging.getLogger("lerobot_tfd.demo")
 
-# Per budget: what each step runs. The evaluation's envs step in worker processes (`async_envs`) where episodes
-# are long enough to repay starting them (measured: ~4 s a worker here), in this process for the tests' tiny ones. `tiny` is for the tests; `default` takes 11.3 min on a 2-core CPU (measured);
-# `full` is the paper's scale (a GPU, and real Ego4D FHO through --fho_root).
+# Per budget: what each step runs. `tiny` is for the tests; `default` takes 11.3 min on a 2-core CPU (measured);
+# `full` is the paper's scale (a GPU, and real Ego4D FHO through --fho_root). The evaluation's envs step in
+# worker processes (`async_envs`) where episodes are long enough to repay starting them (measured: ~4 s a worker
+# here), in this process for the tests' tiny ones. An evaluation episode is as long as the demonstrations'
+# `max_steps` unless `episode_length` says otherwise (`tiny`: 20 steps, a smoke test).
 BUDGETS: dict[str, dict] = {
     "tiny": {
         "synth": {"tasks": ["drawer-open-v3"], "train_rollouts": 2, "val_rollouts": 1, "train_perturbed": 1,
@@ -71,7 +73,7 @@ BUDGETS: dict[str, dict] = {
         "finetune": {"image_size": 112, "num_frames": 8, "steps": 250, "batch_size": 4, "lr": 1e-4, "log_freq": 25},
         "record": {"n_episodes": 10, "image_size": 112, "max_steps": 200, "steps_after_success": 200},
         "bc": {"steps": 1000, "batch_size": 32, "log_freq": 100},
-        "eval": {"n_episodes": 30, "batch_size": 10, "episode_length": 200, "async_envs": True},
+        "eval": {"n_episodes": 30, "batch_size": 10, "episode_length": None, "async_envs": True},
         "analysis": {"tasks": ["drawer-open-v3", "button-press-topdown-v3", "door-open-v3", "window-open-v3"],
                      "episodes_per_task": 2, "max_frames": 200, "n_boot": 2000},
         "disk_gb": 1.5,
@@ -330,7 +332,8 @@ def eval_steps(cfg: DemoConfig, b: dict, out: Path) -> list[Step]:
             *flags("policy", path=out / f"bc_{label}" / "checkpoints" / "last" / "pretrained_model"),
             *flags("policy", device=cfg.device),
             *flags("env", type="tfd_metaworld", task=cfg.task, camera=cfg.camera),
-            *flags("env", image_size=b["record"]["image_size"], episode_length=ev["episode_length"] or None),
+            *flags("env", image_size=b["record"]["image_size"]),
+            *flags("env", episode_length=eval_episode_length(b)),
             *flags(
                 "eval",
                 n_episodes=ev["n_episodes"],

@@ -22,6 +22,12 @@ from typing import Any
 LOSS_LINE = re.compile(r"step:\S+ smpl:\S+ .*?\bloss:([-\d.eE+naN]+)")
 
 
+def eval_episode_length(budget: dict) -> int | None:
+    """A demo budget's evaluation episode length: its `episode_length`, else the demonstrations' `max_steps`
+    (None: the env's own 500)."""
+    return budget["eval"].get("episode_length") or budget["record"].get("max_steps")
+
+
 def wilson_ci(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
     """Wilson score 95 % interval of a success rate (sound at 0 / n and n / n, unlike the normal one)."""
     if n == 0:
@@ -380,7 +386,7 @@ def _success_section(d: _Doc, src: Sources, headline: dict) -> None:
     d.table(
         ["policy", "successes", "success rate", "95% CI (Wilson; paired bootstrap for the difference)"], rows
     )
-    length = src.demo["budget"]["eval"].get("episode_length") or 500
+    length = eval_episode_length(src.demo["budget"]) or 500
     shortened = "" if length == 500 else ", shortened from MetaWorld's 500 by the budget"
     d.p(
         f"Both policies ran on the same start states: environment seeds {src.demo['eval_seed']}.. (demonstrations "
