@@ -726,13 +726,16 @@ def paired_comparisons(cfg: BenchmarkConfig, runs: list[dict]) -> dict:
 
 def power_for(paired_runs: list[tuple[list[float], list[float]]], delta: float = 0.03) -> dict:
     """Variance components of measured paired differences and the (seeds, episodes) that would resolve `delta`."""
-    from lerobot_tfd.comparison import sample_size, variance_components
+    from lerobot_tfd.comparison import fewest_seeds, sample_size, variance_components
 
     comps = variance_components(paired_runs)
+    least = fewest_seeds(delta, comps["seed"])
+    seeds = sorted({3, 5, 10, 20, 50, least, 2 * least})
     return {
         "delta": delta,
         **comps,
-        "episodes_per_seed_needed": sample_size(delta, comps["episode"], comps["seed"]),
+        "fewest_seeds": least,
+        "episodes_per_seed_needed": sample_size(delta, comps["episode"], comps["seed"], seeds=seeds),
     }
 
 
@@ -776,6 +779,11 @@ def _paired_lines(cfg: BenchmarkConfig, paired: dict) -> list[str]:
             f"  - power: variance of a paired episode difference {pw['episode']:.3f}, {between}; a true "
             f"{100 * pw['delta']:.0f}-point difference needs, at 80 % power and 5 % two-sided, "
             f"episodes per seed: {need}"
+            + (
+                f" (with fewer than {pw['fewest_seeds']} seeds no number of episodes resolves it)"
+                if pw.get("fewest_seeds", 1) > 1
+                else ""
+            )
         )
     return lines
 

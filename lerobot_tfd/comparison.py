@@ -10,7 +10,8 @@ mean.
 * Several training seeds: a **hierarchical bootstrap** -- resample the seeds, then the episodes within each
   resampled seed -- because the seeds, not only the episodes, vary (each seed is a different policy).
 * `sample_size`: from the measured variance components (between seeds, between episodes of a seed), how many
-  seeds and episodes would resolve a given difference (e.g. the paper's 3 points on MetaWorld).
+  seeds and episodes would resolve a given difference (e.g. the paper's 3 points on MetaWorld); `fewest_seeds`:
+  below how many seeds no number of episodes can.
 
 Outcomes are matched by environment seed (`pair_by_seed`): two runs with different seeds or episode counts are
 refused, never silently compared unpaired; two policies trained for other tasks, views or action sizes are refused
@@ -255,3 +256,11 @@ def sample_size(
         room = budget - seed_var / s
         out[s] = None if room <= 0 else max(1, math.ceil(episode_var / (s * room)))
     return out
+
+
+def fewest_seeds(delta: float, seed_var: float) -> int:
+    """The fewest training seeds S with which `sample_size` finds any N for `delta`: the between-seed variance
+    alone, seed_var / S, must fit under (delta / (1.96 + 0.84))^2 (1 when the seeds do not vary)."""
+    if seed_var < 0:
+        raise ValueError(f"a variance cannot be negative, got seed_var={seed_var}")
+    return math.floor(seed_var / (delta / (Z95 + Z80)) ** 2) + 1

@@ -110,6 +110,8 @@ def test_runner_writes_table_curves_and_json_and_resumes_exactly(tmp_path, monke
     pair = saved["paired"]["tfd"]["all"]
     assert pair["episodes"] == 3 and pair["seeds"] == 1 and pair["method"] == "paired bootstrap over episodes"
     assert set(saved["paired"]["tfd"]) == {"drawer-open-v3", "all", "power"}
+    # one training seed: the between-seed variance is not measurable, taken as 0, so one seed can suffice
+    assert saved["paired"]["tfd"]["power"]["fewest_seeds"] == 1
     # demos recorded once, shared by both encoders; the saved encoder's embeddings made once (lerobot-tfd-embed),
     # the random-init base trained from the images
     kept = sorted(p.name for p in (tmp_path / "demos").iterdir())

@@ -12,6 +12,7 @@ from lerobot_tfd.comparison import (
     UnpairedError,
     _percentile_interval,
     compare,
+    fewest_seeds,
     hierarchical_bootstrap,
     mcnemar_exact,
     pair_by_seed,
@@ -118,6 +119,10 @@ def test_sample_size_arithmetic():
     assert need[3] == math.ceil(z * 0.2 / (3 * 0.03**2)) and need[10] == math.ceil(z * 0.2 / (10 * 0.03**2))
     # with seed variance, few seeds cannot get there however many episodes
     assert sample_size(0.03, episode_var=0.2, seed_var=0.01, seeds=(3,))[3] is None
+    # by hand: (0.03 / 2.8016)^2 = 1.1467e-4, and 0.01 / 1.1467e-4 = 87.2 -> 88 seeds at least
+    assert fewest_seeds(0.03, 0.01) == 88 and fewest_seeds(0.03, 0.0) == 1
+    edge = sample_size(0.03, episode_var=0.2, seed_var=0.01, seeds=(87, 88))
+    assert edge[87] is None and edge[88] is not None
     comps = variance_components([([0, 1, 0, 1], [1, 1, 0, 1]), ([0, 0, 0, 0], [0, 0, 0, 0])])
     # within-seed variances of d: [0,0,0,...]: seed 1 d = [1, 0, 0, 0] -> var 0.25; seed 2 -> 0
     assert comps["episode"] == pytest.approx(0.125) and comps["seeds_measured"] == 2
