@@ -11,7 +11,7 @@ package's env plugins, on held-out seeds.
 
 Reported (`results.md`, `results.json`, `curves_<suite>.png`): per task and suite average, both
 * **max over evaluations** -- R3M's and the paper's number (it picks the best evaluation, which flatters), and
-* **mean of the last 3 evaluations, +- 95 % CI over seeds** (Student's t; what reviewers asked for), and
+* **mean of the last 3 evaluations (all of them when a run has fewer), +- 95 % CI over seeds** (Student's t), and
 * **the paired difference against the first encoder** at the final evaluation: every policy is evaluated on
   the same start states (env seeds `eval_seed`, `eval_seed + 1`, ...), so episodes pair up; a paired bootstrap
   over episodes (one training seed) or a hierarchical bootstrap over seeds then episodes (several) gives its
@@ -668,7 +668,9 @@ def build_table(cfg: BenchmarkConfig, runs: list[dict]) -> tuple[dict, dict, str
             )
             + " |"
         )
-    lines += ["", "**Mean of the last 3 evaluations, +- 95 % CI over seeds:**", "", head, sep]
+    n_evals = max((len(r["evals"]) for r in runs), default=0)
+    last = "3 evaluations" if n_evals >= 3 else f"{n_evals} evaluations (all a run has)"
+    lines += ["", f"**Mean of the last {last}, +- 95 % CI over seeds:**", "", head, sep]
     for label, row in table.items():
         lines.append(
             f"| {label} | "

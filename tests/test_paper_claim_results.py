@@ -35,3 +35,5 @@ def test_the_committed_claim_table_is_rebuilt_from_its_episodes():
     assert json.loads(json.dumps(table)) == saved["table"], hint
     assert markdown == (RESULTS / "results.md").read_text(), hint
     assert "No difference shown at this size" in markdown
+    # two evaluations a run (steps 2500 and 5000): the "last 3" table says it averages both
+    assert "**Mean of the last 2 evaluations (all a run has), +- 95 % CI over seeds:**" in markdown
