@@ -728,11 +728,11 @@ def paired_comparisons(cfg: BenchmarkConfig, runs: list[dict]) -> dict:
 
 def power_for(paired_runs: list[tuple[list[float], list[float]]], delta: float = 0.03) -> dict:
     """Variance components of measured paired differences and the (seeds, episodes) that would resolve `delta`."""
-    from lerobot_tfd.comparison import fewest_seeds, sample_size, variance_components
+    from lerobot_tfd.comparison import SEED_COUNTS, fewest_seeds, sample_size, variance_components
 
     comps = variance_components(paired_runs)
     least = fewest_seeds(delta, comps["seed"])
-    seeds = sorted({3, 5, 10, 20, 50, least, 2 * least})
+    seeds = sorted({*SEED_COUNTS, least, 2 * least})
     return {
         "delta": delta,
         **comps,
@@ -783,7 +783,7 @@ def _paired_lines(cfg: BenchmarkConfig, paired: dict) -> list[str]:
             f"episodes per seed: {need}"
             + (
                 f" (with fewer than {pw['fewest_seeds']} seeds no number of episodes resolves it)"
-                if pw.get("fewest_seeds", 1) > 1
+                if pw["fewest_seeds"] > 1
                 else ""
             )
         )

@@ -244,13 +244,22 @@ def variance_components(pairs: Sequence[tuple[Sequence[float], Sequence[float]]]
     return {"episode": within, "seed": between, "seeds_measured": len(diffs), "episodes_per_seed": n}
 
 
+SEED_COUNTS = (3, 5, 10, 20, 50)  # the numbers of training seeds a power report lists by default
+
+
+def _variance_budget(delta: float) -> float:
+    """The largest variance of an estimated difference at which a two-sided 5 % test detects a true `delta`
+    with 80 % power: (delta / (1.96 + 0.84))^2."""
+    return (delta / (Z95 + Z80)) ** 2
+
+
 def sample_size(
-    delta: float, episode_var: float, seed_var: float, seeds: Sequence[int] = (3, 5, 10, 20, 50)
+    delta: float, episode_var: float, seed_var: float, seeds: Sequence[int] = SEED_COUNTS
 ) -> dict[int, int | None]:
     """For each number of seeds S, the episodes per seed N a two-sided 5 % test needs to detect a true
     difference `delta` with 80 % power: (1.96 + 0.84)^2 (seed_var / S + episode_var / (S N)) <= delta^2.
     None where S seeds cannot get there with any N (the between-seed variance alone is too large)."""
-    budget = (delta / (Z95 + Z80)) ** 2
+    budget = _variance_budget(delta)
     out: dict[int, int | None] = {}
     for s in seeds:
         room = budget - seed_var / s
@@ -263,4 +272,4 @@ def fewest_seeds(delta: float, seed_var: float) -> int:
     alone, seed_var / S, must fit under (delta / (1.96 + 0.84))^2 (1 when the seeds do not vary)."""
     if seed_var < 0:
         raise ValueError(f"a variance cannot be negative, got seed_var={seed_var}")
-    return math.floor(seed_var / (delta / (Z95 + Z80)) ** 2) + 1
+    return math.floor(seed_var / _variance_budget(delta)) + 1
