@@ -19,6 +19,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from lerobot_tfd.envs.metaworld_sim import MAX_EPISODE_STEPS
+
 LOSS_LINE = re.compile(r"step:\S+ smpl:\S+ .*?\bloss:([-\d.eE+naN]+)")
 
 
@@ -386,8 +388,12 @@ def _success_section(d: _Doc, src: Sources, headline: dict) -> None:
     d.table(
         ["policy", "successes", "success rate", "95% CI (Wilson; paired bootstrap for the difference)"], rows
     )
-    length = eval_episode_length(src.demo["budget"]) or 500
-    shortened = "" if length == 500 else ", shortened from MetaWorld's 500 by the budget"
+    length = eval_episode_length(src.demo["budget"]) or MAX_EPISODE_STEPS
+    shortened = (
+        ""
+        if length == MAX_EPISODE_STEPS
+        else f", shortened from MetaWorld's {MAX_EPISODE_STEPS} by the budget"
+    )
     d.p(
         f"Both policies ran on the same start states: environment seeds {src.demo['eval_seed']}.. (demonstrations "
         f"use seeds from {src.settings['seed']}); success is MetaWorld's at the final step of each {length}-step "
