@@ -2,7 +2,12 @@
 
     with atomic_dir("outputs/sim_fho", overwrite=True) as tmp:   # write everything into `tmp` ...
         write(tmp)                                               # ... then `tmp` replaces the output
+    atomic_write_json(run / "state.json", state)                 # a file a reader parses: whole or not at all
     check_same_settings(saved, now, keys, what="outputs/run")    # --resume only with the same settings
+
+Every file that a resumed run or a reader parses is written through `atomic_file` (or `atomic_write_text` /
+`atomic_write_json` / `atomic_symlink` over it), or inside an `atomic_dir`; nothing of the kind is written in
+place.
 
 `atomic_dir` writes into `.<name>.tmp-<pid>` next to the final place and swaps it in only once the body
 finished: an interrupted run (an exception, Ctrl-C, kill -9) leaves the previous output as it was, never half
@@ -15,6 +20,7 @@ output starts (their pid is in the name; a folder of a live process is left alon
 from __future__ import annotations
 
 import errno
+import json
 import logging
 import os
 import re
@@ -34,11 +40,47 @@ def tmp_path(final: Path, pid: int | None = None) -> Path:
     return final.with_name(f".{final.name}.tmp-{os.getpid() if pid is None else pid}")
 
 
-def atomic_write_text(final: Path, text: str) -> None:
-    """Write a small file whole or not at all: through `tmp_path(final)`, then one `os.replace`."""
+@contextmanager
+def atomic_file(final: str | Path) -> Iterator[Path]:
+    """Yield the path to write a file at; when the body finishes, that file replaces `final` in one
+    `os.replace`, so a reader (or a resumed run) sees the old file or the new one, never part of one. On an
+    exception, or a kill, `final` is untouched; the partial file is removed (a killed writer's, by the next
+    `clean_stale`).
+
+        with atomic_file(ckpt / "optimizer.pt") as tmp:
+            torch.save(optimizer.state_dict(), tmp)
+    """
+    final = Path(final)
     tmp = tmp_path(final)
-    tmp.write_text(text)
+    tmp.unlink(missing_ok=True)
+    try:
+        yield tmp
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    if not tmp.is_file():
+        raise FileNotFoundError(f"{final}: the writer did not create {tmp}")
     os.replace(tmp, final)
+
+
+def atomic_write_text(final: str | Path, text: str) -> None:
+    """Write a text file whole or not at all (`atomic_file`)."""
+    with atomic_file(final) as tmp:
+        tmp.write_text(text)
+
+
+def atomic_write_json(final: str | Path, data: Any, *, indent: int | None = 2) -> None:
+    """Write `data` as JSON whole or not at all (`atomic_file`); the text ends with a newline."""
+    atomic_write_text(final, json.dumps(data, indent=indent) + "\n")
+
+
+def atomic_symlink(link: str | Path, target: str | Path) -> None:
+    """Point the symlink `link` at `target` in one `os.replace` (never a moment without a `link`)."""
+    link = Path(link)
+    tmp = tmp_path(link)
+    tmp.unlink(missing_ok=True)
+    tmp.symlink_to(target)
+    os.replace(tmp, link)
 
 
 def _old_path(final: Path, pid: int | None = None) -> Path:
@@ -100,7 +142,10 @@ def _clean(found: list[tuple[Path, str, int]]) -> list[Path]:
             os.replace(path, final)
             continue
         logger.warning("removing %s, left by an interrupted run (pid %d)", path, pid)
-        shutil.rmtree(path, ignore_errors=True)
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path, ignore_errors=True)
+        else:
+            path.unlink(missing_ok=True)
         removed.append(path)
     return removed
 

@@ -5,7 +5,12 @@ EfficientNet-Lite; one module each, listed in `registry.FAMILIES`), their origin
 from lerobot_tfd.encoders.base import Backbone, BackboneSpec, CheckpointLayout, ClipFeatures
 from lerobot_tfd.encoders.checkpoints import CheckpointError, ImportReport, load_original_checkpoint
 from lerobot_tfd.encoders.efficientnet import EfficientNetLite, imagenet_classifier
-from lerobot_tfd.encoders.loading import encoder_directory, load_encoder
+from lerobot_tfd.encoders.loading import (
+    MissingWeightsError,
+    encoder_directory,
+    has_installed_weights,
+    load_encoder,
+)
 from lerobot_tfd.encoders.registry import (
     BACKBONES,
     FAMILIES,
@@ -30,6 +35,7 @@ __all__ = [
     "EfficientNetLite",
     "ImportReport",
     "MVPViT",
+    "MissingWeightsError",
     "R3MResNet",
     "SpaceTimeTransformer",
     "TFDEncoder",
@@ -38,6 +44,7 @@ __all__ = [
     "encoder_directory",
     "get_backbone_spec",
     "get_family",
+    "has_installed_weights",
     "imagenet_classifier",
     "load_encoder",
     "load_original_checkpoint",

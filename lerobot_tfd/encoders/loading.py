@@ -5,8 +5,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from lerobot_tfd.encoders.registry import BACKBONES
-from lerobot_tfd.encoders.tfd_encoder import TFDEncoder
+from lerobot_tfd.encoders.registry import BACKBONES, get_backbone_spec, get_family
+from lerobot_tfd.encoders.tfd_encoder import RANDOM_WEIGHTS, TFDEncoder
 
 _HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
 
@@ -19,15 +19,51 @@ def encoder_directory(path: Path) -> Path | None:
     return None
 
 
-def load_encoder(spec: str, weights: str | None = None, image_size: int | None = None) -> TFDEncoder:
+class MissingWeightsError(ValueError):
+    """A backbone name given where trained weights are needed, with none given and none installed: the encoder
+    would be a randomly initialised network. The message names the backbone and the option to pass."""
+
+
+def has_installed_weights(name: str) -> bool:
+    """Whether backbone `name` has pretrained weights that install with the package (the ImageNet family's
+    wheels); R3M / MVP / EgoVLP weights must be given as a file."""
+    spec = get_backbone_spec(name)
+    try:
+        return get_family(spec.family).default_weights(spec) is not None
+    except ImportError:  # the family ships weights, in a wheel that is not installed: `from_backbone` says so
+        return True
+
+
+def load_encoder(
+    spec: str,
+    weights: str | None = None,
+    image_size: int | None = None,
+    *,
+    require_weights: bool = False,
+    weights_option: str = "encoder_weights",
+) -> TFDEncoder:
     """A `TFDEncoder` from `spec`:
 
-    * a backbone name (`r3m-resnet18`, ...) -- built, with `weights` imported from an original checkpoint;
+    * a backbone name (`r3m-resnet18`, ...) -- built, with `weights` imported from an original checkpoint
+      (`"random"`: random initialisation, on purpose);
     * a directory holding a saved `TFDEncoder` (config.json + model.safetensors), or a training output
       directory with one in `encoder/`;
     * a Hub repo id (`user/name`) -- read from the Hub, or offline from the local Hub cache.
+
+    `require_weights`: refuse (`MissingWeightsError`) a backbone name that would be randomly initialised
+    because no `weights` were given and none install with the package -- what a policy or an embedding pass
+    needs, where a random encoder is a silent mistake unless asked for with `weights="random"`.
+    `weights_option` is how the error names the option (`--policy.encoder_weights`, ...).
     """
     if spec in BACKBONES:
+        if require_weights and weights is None and not has_installed_weights(spec):
+            raise MissingWeightsError(
+                f"backbone {spec!r} has no pretrained weights installed and `{weights_option}` names none: the "
+                f"encoder would be a randomly initialised network. Pass `--{weights_option}=<its original "
+                f"checkpoint>` (e.g. R3M's model.pt), `--{weights_option}={RANDOM_WEIGHTS}` if a random encoder is "
+                "what you want, or an encoder with weights: a pretrained backbone (imagenet-efficientnet-lite0), "
+                "a saved TFDEncoder directory or a Hub id"
+            )
         return TFDEncoder.from_backbone(spec, weights=weights, image_size=image_size)
     if weights is not None:
         raise ValueError(
