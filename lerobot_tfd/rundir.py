@@ -185,6 +185,31 @@ def check_writable(
     return final
 
 
+def check_not_source(
+    output: str | Path, sources: Mapping[str, str | Path | None], *, what: str = "output", option: str
+) -> None:
+    """Refuse to write `output` where it would replace or sit inside one of its `sources` -- or hold one --,
+    whatever `--overwrite` says: `{option: path}` of each source the writer reads (None: not given). A
+    `ValueError` names both paths and the option to change (`option`, e.g. `--out_root`)."""
+    out = Path(output).expanduser().resolve()
+    for name, source in sources.items():
+        if source is None:
+            continue
+        src = Path(source).expanduser().resolve()
+        if out == src:
+            relation = "is"
+        elif out.is_relative_to(src):
+            relation = "is inside"
+        elif src.is_relative_to(out):
+            relation = "contains"
+        else:
+            continue
+        raise ValueError(
+            f"{what} {out} {relation} the source {src} ({name}): writing it would replace what is being read, "
+            f"whatever --overwrite says; choose another {option}"
+        )
+
+
 @contextmanager
 def atomic_dir(
     final: str | Path,
