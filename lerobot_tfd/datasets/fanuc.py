@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
+from lerobot_tfd.cli import run_cli
 from lerobot_tfd.datasets.tfrecord import TFRecordError, parse_example, read_records
 from lerobot_tfd.datasets.writing import atomic_dataset_dir, mark_in_progress
 
@@ -453,3 +454,20 @@ def push(cfg: FanucConfig, root: Path) -> None:
         repo_type="dataset",
         commit_message="Dataset card (lerobot_tfd)",
     )
+
+
+def _convert_and_print(cfg: FanucConfig) -> None:
+    root, report = convert(cfg)
+    print(
+        f"{report.episodes} episodes, {report.frames} frames, {len(report.tasks)} tasks written to {root}; "
+        f"joint-velocity source: {report.velocity_sources}; skipped: {len(report.skipped)}"
+    )
+
+
+def main() -> None:
+    """`lerobot-tfd-fanuc` entry point."""
+    run_cli(FanucConfig, _convert_and_print, prog="lerobot-tfd-fanuc", user_errors=(FanucConversionError,))
+
+
+if __name__ == "__main__":
+    main()

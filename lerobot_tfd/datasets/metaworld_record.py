@@ -16,7 +16,6 @@ and writes them in the conventions of LeRobot's own MetaWorld env, so a policy t
 
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -27,7 +26,7 @@ from tqdm import tqdm
 
 from lerobot_tfd.datasets.writing import atomic_dataset_dir, mark_in_progress
 from lerobot_tfd.envs import metaworld_sim as mw
-from lerobot_tfd.envs import suites
+from lerobot_tfd.envs import suites, views
 
 logger = logging.getLogger(__name__)
 
@@ -235,17 +234,18 @@ def record_metaworld(cfg: RecordConfig) -> Path:
         bar.close()
         dataset.finalize()
         renderer.close()
-        meta = {
-            "recorder": "lerobot-tfd-record",
-            "config": asdict(cfg),
-            "task_description": description,
-            "camera_keys": keys,
-            "episodes": kept,
-            "failed_seeds": failed,
-            "expert": type(policy).__name__,
-            "fps": FPS,
-        }
-        (tmp / "meta" / "tfd_record.json").write_text(json.dumps(meta, indent=2) + "\n")
+        views.write_record(
+            tmp,
+            suite="metaworld",
+            task=cfg.task,
+            cameras=keys,
+            config=asdict(cfg),
+            task_description=description,
+            episodes=kept,
+            failed_seeds=failed,
+            expert=type(policy).__name__,
+            fps=FPS,
+        )
     logger.info(
         "wrote %d episodes (%d frames) of %s to %s", len(kept), sum(e["length"] for e in kept), cfg.task, root
     )

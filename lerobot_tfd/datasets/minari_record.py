@@ -17,7 +17,6 @@ read locally (`minari.load_dataset`, `MINARI_DATASETS_PATH`), never downloaded.
 
 from __future__ import annotations
 
-import json
 import logging
 from pathlib import Path
 from typing import Any
@@ -27,6 +26,7 @@ from tqdm import tqdm
 
 from lerobot_tfd.datasets.writing import atomic_dataset_dir, mark_in_progress
 from lerobot_tfd.envs import suites
+from lerobot_tfd.envs.views import write_record
 
 logger = logging.getLogger(__name__)
 
@@ -156,19 +156,14 @@ def record_minari(cfg: Any) -> Path:
             out.save_episode()
         out.finalize()
         renderer.close()
-        (tmp / "meta" / "tfd_record.json").write_text(
-            json.dumps(
-                {
-                    "recorder": "lerobot-tfd-record",
-                    "suite": suite,
-                    "task": cfg.task,
-                    "minari_dataset": cfg.minari_dataset,
-                    "episodes": len(episodes),
-                    "cameras": keys,
-                    "image_size": cfg.image_size,
-                    "render": cfg.render,
-                },
-                indent=2,
-            )
+        write_record(
+            tmp,
+            suite=suite,
+            task=cfg.task,
+            cameras=keys,
+            minari_dataset=cfg.minari_dataset,
+            episodes=len(episodes),
+            image_size=cfg.image_size,
+            render=cfg.render,
         )
     return root

@@ -26,10 +26,12 @@ from lerobot.configs import PipelineFeatureType, PolicyFeature
 from lerobot.processor import InfoProcessorStep, ProcessorStepRegistry
 
 from lerobot_tfd.envs import suites
+from lerobot_tfd.rundir import atomic_write_json
 
 logger = logging.getLogger(__name__)
 
 INFO_KEY = "tfd_view"
+RECORDER = "lerobot-tfd-record"
 RECORD_FILE = Path("meta") / "tfd_record.json"
 SUITE_NAMES = {"metaworld": "MetaWorld", "kitchen": "Franka Kitchen", "adroit": "Adroit"}
 
@@ -39,32 +41,31 @@ def canonical_view(suite: str, camera: str) -> str:
     return suites.METAWORLD_VIEWS.get(camera, camera) if suite == "metaworld" else camera
 
 
-def dataset_views(root: str | Path) -> tuple[str | None, dict[str, str]]:
-    """(suite, {image key: camera}) of a dataset written by `lerobot-tfd-record`; (None, {}) for others.
-
-    Raises ValueError, naming the file, when `meta/tfd_record.json` exists but cannot be read as one.
-    """
-    path = Path(root) / RECORD_FILE
-    if not path.is_file():
-        return None, {}
-    try:
-        meta = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise ValueError(f"{path}: not a readable lerobot-tfd-record file ({err})") from err
-    if not isinstance(meta, dict) or meta.get("recorder") != "lerobot-tfd-record":
-        return None, {}
-    suite = meta.get("suite") or (meta.get("config") or {}).get("suite")  # Minari records / MetaWorld records
-    cameras = meta.get("cameras") if "cameras" in meta else meta.get("camera_keys")
-    if suite not in SUITE_NAMES or not isinstance(cameras, dict) or not cameras:
-        raise ValueError(
-            f"{path}: expected a `suite` ({', '.join(SUITE_NAMES)}) and a {{camera: image key}} map "
-            f"(`cameras` or `camera_keys`); got suite={suite!r}, cameras={cameras!r}"
-        )
-    return suite, {str(key): str(camera) for camera, key in cameras.items()}
+def write_record(root: str | Path, *, suite: str, task: str, cameras: dict[str, str], **details: Any) -> None:
+    """Write `meta/tfd_record.json` of a dataset `lerobot-tfd-record` made -- the one writer of that file (the
+    MetaWorld and the Minari recorders both call it): the suite, the task, `{camera: image key}` and what
+    else the recorder states (`details`: its config, episodes, ...). Atomic: whole or absent."""
+    if suite not in SUITE_NAMES:
+        raise ValueError(f"`suite` must be one of {', '.join(SUITE_NAMES)}, got {suite!r}")
+    record = {"recorder": RECORDER, "suite": suite, "task": task, "cameras": dict(cameras), **details}
+    (Path(root) / RECORD_FILE).parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(Path(root) / RECORD_FILE, record)
 
 
-def dataset_task(root: str | Path) -> str | None:
-    """The task a `lerobot-tfd-record` dataset demonstrates (its recorded `config.task`); None for others."""
+def copy_record(source_root: str | Path, target_root: str | Path) -> bool:
+    """Copy a dataset's `meta/tfd_record.json` into a dataset derived from it (an embedded copy keeps its
+    views); False when the source has none."""
+    record = read_record(source_root)
+    if record is None:
+        return False
+    (Path(target_root) / RECORD_FILE).parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(Path(target_root) / RECORD_FILE, record)
+    return True
+
+
+def read_record(root: str | Path) -> dict[str, Any] | None:
+    """`meta/tfd_record.json` of a dataset (None when it has none, or holds another tool's record); a
+    `ValueError` naming the file when it is not readable JSON."""
     path = Path(root) / RECORD_FILE
     if not path.is_file():
         return None
@@ -72,7 +73,37 @@ def dataset_task(root: str | Path) -> str | None:
         meta = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
         raise ValueError(f"{path}: not a readable lerobot-tfd-record file ({err})") from err
-    task = (meta.get("config") or {}).get("task") if isinstance(meta, dict) else None
+    if not isinstance(meta, dict) or meta.get("recorder") != RECORDER:
+        return None
+    return meta
+
+
+def dataset_views(root: str | Path) -> tuple[str | None, dict[str, str]]:
+    """(suite, {image key: camera}) of a dataset written by `lerobot-tfd-record`; (None, {}) for others.
+
+    Raises ValueError, naming the file, when `meta/tfd_record.json` exists but cannot be read as one.
+    Records written before `write_record` existed (MetaWorld: the suite in `config`, `camera_keys`) are read
+    too.
+    """
+    meta = read_record(root)
+    if meta is None:
+        return None, {}
+    suite = meta.get("suite") or (meta.get("config") or {}).get("suite")
+    cameras = meta.get("cameras") if "cameras" in meta else meta.get("camera_keys")
+    if suite not in SUITE_NAMES or not isinstance(cameras, dict) or not cameras:
+        raise ValueError(
+            f"{Path(root) / RECORD_FILE}: expected a `suite` ({', '.join(SUITE_NAMES)}) and a {{camera: image "
+            f"key}} map (`cameras` or `camera_keys`); got suite={suite!r}, cameras={cameras!r}"
+        )
+    return suite, {str(key): str(camera) for camera, key in cameras.items()}
+
+
+def dataset_task(root: str | Path) -> str | None:
+    """The task a `lerobot-tfd-record` dataset demonstrates; None for others."""
+    meta = read_record(root)
+    if meta is None:
+        return None
+    task = meta.get("task") or (meta.get("config") or {}).get("task")
     return str(task) if task else None
 
 
