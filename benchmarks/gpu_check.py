@@ -15,15 +15,16 @@ Rows, each bounded by its own budget (a few minutes in all on one H100, at most 
   64 uint8 frames at 224 px, `lerobot-tfd-embed`'s default batch; fp32, inference mode; 15 s at most each).
 - **CPU vs GPU embeddings** of the same 8 images under each encoder, fp32 with TF32 off (matmuls and cuDNN
   convolutions in IEEE fp32): the max absolute error and rel, the worst over the images of
-  ||gpu - cpu|| / ||cpu||; PASS when rel <= 1e-3 (`AGREEMENT_RTOL`).
+  ||gpu - cpu|| / ||cpu||; PASS when rel <= 1e-3 (`AGREEMENT_RTOL`). Beside it, not judged, rel at torch's
+  default precision (cuDNN convolutions in TF32): what TF32 costs, and whether the bound tells them apart.
 - **A `lerobot-eval` batch** with `MUJOCO_GL=egl`: an untrained `tfd_bc` for one 224 px camera, as
   `benchmarks/eval_speed.py` builds it (the row names its encoder), on `tfd_metaworld` drawer-open-v3:
   8 episodes of 100 steps at `--eval.batch_size=4` (240 s at most); only where lerobot and metaworld import
   (the venv that `scripts/setup.sh` makes), else the row says it is skipped and why.
 
 An encoder starts from its pretrained weights where they are installed (EfficientNet-Lite0's wheel, in that
-venv), else from a random init (R3M's weights never install; a bare GPU machine lacks the wheel): speed and
-agreement do not depend on the weights, and each row names which it had.
+venv), else from a random init (R3M's weights never install; a bare GPU machine lacks the wheel): the speed
+does not depend on the weights, and each row names which it had.
 
 Without a GPU the check prints "no GPU: skipped", every GPU row "skipped: no GPU", and exits 0. A row that
 fails says FAIL with its reason; the exit status is 1 when any row failed, after the whole table.
@@ -67,7 +68,9 @@ from lerobot_tfd.integrity import read_json
 from lerobot_tfd.rundir import atomic_write_json, atomic_write_text
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-AGREEMENT_RTOL = 1e-3  # fp32 with TF32 off differs from the CPU by ~1e-6; TF32 alone would reach ~1e-3
+# fp32 with TF32 off differs from the CPU only by rounding and summation order, far below this (expected, not
+# yet measured on a GPU here); the row also shows the error at torch's default precision (TF32 convolutions)
+AGREEMENT_RTOL = 1e-3
 GRAD_CLIP = 1.0  # lerobot-tfd-train's default --grad_clip_norm
 TRAIN_BACKBONE = "r3m-resnet18"
 EMBED_BACKBONES = ("imagenet-efficientnet-lite0", "r3m-resnet18")
@@ -310,7 +313,8 @@ def embedding_pass(name: str, device: torch.device, sizes: Sizes) -> Outcome:
 
 
 def embedding_agreement(name: str, device: torch.device, sizes: Sizes) -> Outcome:
-    """The embeddings of the same images on the CPU and on `device`, fp32 with TF32 off there."""
+    """The embeddings of the same images on the CPU and on `device`, fp32 with TF32 off there (judged); at
+    torch's default precision there (cuDNN convolutions in TF32), shown beside it: what TF32 costs."""
     torch.manual_seed(0)
     encoder, weights = build_encoder(name, sizes.embed_size)
     encoder = encoder.eval()
@@ -319,11 +323,18 @@ def embedding_agreement(name: str, device: torch.device, sizes: Sizes) -> Outcom
     images = torch.randint(0, 256, (sizes.agree_images, 3, size, size), dtype=torch.uint8, generator=g)
     with torch.inference_mode():
         on_cpu = encoder(images)
+        encoder, images = encoder.to(device), images.to(device)
         with ieee_fp32():
-            on_device = encoder.to(device)(images.to(device)).cpu()
+            on_device = encoder(images).cpu()
+        by_default = encoder(images).cpu()
+    default = (
+        f"conv {torch.backends.cudnn.conv.fp32_precision}, matmul {torch.backends.cuda.matmul.fp32_precision}"
+    )
     a = agreement(on_cpu, on_device)
+    a["rel_default_precision"] = agreement(on_cpu, by_default)["rel"]
     result = (
-        f"max abs {a['max_abs']:.2e}, rel {a['rel']:.2e} (PASS when rel <= {a['rtol']:g}, fp32, TF32 off); "
+        f"max abs {a['max_abs']:.2e}, rel {a['rel']:.2e} (PASS when rel <= {a['rtol']:g}, fp32, TF32 off; "
+        f"at torch's default ({default}) rel {a['rel_default_precision']:.2e}, not judged); "
         f"{weights}, {sizes.agree_images} images at {size} px on {device.type}"
     )
     return Outcome(result, a["status"], a)
@@ -468,6 +479,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--device=cuda: torch sees no GPU here")
     name = args.device or ("cuda" if torch.cuda.is_available() else None)
     device = torch.device(name) if name else None
+    if args.out.exists() and not args.out.is_dir():
+        parser.error(f"--out {args.out} (OUT for scripts/gpu_check.sh) is a file; name a directory")
     start = time.perf_counter()
     args.out.mkdir(parents=True, exist_ok=True)
     rows = gpu_rows(device, QUICK if args.quick else FULL, args.out) if device else skipped_rows()

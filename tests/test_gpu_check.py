@@ -22,6 +22,7 @@ from benchmarks.gpu_check import (
     checked,
     embedding_agreement,
     fine_tuning,
+    main,
     markdown,
 )
 
@@ -94,3 +95,15 @@ def test_the_bf16_fine_tuning_row_runs_on_the_cpu_with_a_finite_loss():
 def test_the_agreement_row_compares_cpu_embeddings_with_the_devices():
     row = checked("agree", lambda: embedding_agreement("r3m-resnet18", torch.device("cpu"), QUICK))
     assert row.status == "PASS" and row.data["rel"] == 0.0  # the CPU against itself: the same numbers
+    assert row.data["rel_default_precision"] == 0.0 and "not judged" in row.result
+
+
+def test_an_out_that_is_a_file_is_refused_naming_it(tmp_path, capsys):
+    taken = tmp_path / "taken"
+    taken.write_text("")
+    with pytest.raises(SystemExit) as exit_:
+        main(["--out", str(taken)])
+    assert exit_.value.code == 2
+    assert (
+        f"--out {taken} (OUT for scripts/gpu_check.sh) is a file; name a directory" in capsys.readouterr().err
+    )
