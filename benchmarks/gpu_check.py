@@ -481,10 +481,9 @@ def main(argv: list[str] | None = None) -> int:
     device = torch.device(name) if name else None
     if args.out.exists() and not args.out.is_dir():
         parser.error(f"--out {args.out} (OUT for scripts/gpu_check.sh) is a file; name a directory")
-    start = time.perf_counter()
+    head, start = header(device), time.perf_counter()  # the header's date: when the checks began
     args.out.mkdir(parents=True, exist_ok=True)
     rows = gpu_rows(device, QUICK if args.quick else FULL, args.out) if device else skipped_rows()
-    head = header(device)
     text = markdown(head, rows, device is not None, time.perf_counter() - start)
     print(text, end="")
     atomic_write_text(args.out / "gpu_check.md", text)
