@@ -27,15 +27,17 @@ from typing import Any
 
 import numpy as np
 
+from lerobot_tfd.errors import UserInputError
+
 Z95 = 1.959963984540054
 Z80 = 0.8416212335729143  # one-sided 80 % power
 
 
-class UnpairedError(ValueError):
+class UnpairedError(UserInputError):
     """Two sets of episodes that are not the same start states (other seeds, or missing episodes)."""
 
 
-class IncomparableError(ValueError):
+class IncomparableError(UserInputError):
     """Two policies that do not do the same thing: trained for other tasks, views or action / input sizes."""
 
 

@@ -17,11 +17,13 @@ from typing import Any
 
 import torch
 
+from lerobot_tfd.errors import UserInputError
+
 HASH_KEY = "weights_sha256"
 _CHUNK = 1 << 22
 
 
-class IntegrityError(ValueError):
+class IntegrityError(UserInputError):
     """A saved file that is damaged, truncated or not of the expected kind; the message names the file."""
 
 

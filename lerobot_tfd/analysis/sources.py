@@ -22,12 +22,14 @@ from pathlib import Path
 
 import numpy as np
 
+from lerobot_tfd.errors import UserInputError
+
 logger = logging.getLogger(__name__)
 
 SPLIT_KEYS = ("state_change", "next.success", "success")
 
 
-class AnalysisInputError(ValueError):
+class AnalysisInputError(UserInputError):
     """Frames that cannot be analysed as asked (no annotation for the split, too few episodes, ...)."""
 
 

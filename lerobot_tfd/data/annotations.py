@@ -27,6 +27,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NamedTuple
 
+from lerobot_tfd.errors import UserInputError
+
 logger = logging.getLogger(__name__)
 
 OSCC_REQUIRED = (
@@ -43,7 +45,7 @@ SCOD_FRAME_REQUIRED = ("frame_number", "width", "height", "bbox")
 SCOD_KINDS = ("pre_frame", "pnr_frame", "post_frame")
 
 
-class AnnotationError(ValueError):
+class AnnotationError(UserInputError):
     """An annotation that breaks the Ego4D FHO schema; the message names the file and the clip."""
 
 

@@ -44,11 +44,12 @@ from torchvision.transforms import v2
 from lerobot_tfd.data import contract
 from lerobot_tfd.data.annotations import OSCCClip, ParseReport, SCODFrame, read_oscc_pnr, read_scod
 from lerobot_tfd.data.frames import FrameReadError, open_store, to_tensor
+from lerobot_tfd.errors import UserInputError
 
 logger = logging.getLogger(__name__)
 
 
-class EmptySplitError(ValueError):
+class EmptySplitError(UserInputError):
     """A split whose annotation files exist but hold no usable sample (every row bad, or no rows)."""
 
 

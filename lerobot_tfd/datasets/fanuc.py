@@ -44,6 +44,7 @@ from PIL import Image
 from lerobot_tfd.cli import run_cli
 from lerobot_tfd.datasets.tfrecord import TFRecordError, parse_example, read_records
 from lerobot_tfd.datasets.writing import atomic_dataset_dir, mark_in_progress
+from lerobot_tfd.errors import UserInputError
 
 logger = logging.getLogger(__name__)
 
@@ -62,7 +63,7 @@ REQUIRED = {
 }
 
 
-class FanucConversionError(ValueError):
+class FanucConversionError(UserInputError):
     """A source problem, with the shard and episode in the message."""
 
 

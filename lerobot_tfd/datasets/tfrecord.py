@@ -23,10 +23,12 @@ from typing import Any, BinaryIO
 import google_crc32c
 import numpy as np
 
+from lerobot_tfd.errors import UserInputError
+
 _MASK_DELTA = 0xA282EAD8
 
 
-class TFRecordError(ValueError):
+class TFRecordError(UserInputError):
     """A TFRecord file that is truncated or fails its checksums; the message names the file and the record."""
 
 
