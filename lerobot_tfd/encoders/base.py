@@ -19,6 +19,11 @@ What a family declares (class attributes and class methods; the defaults here fi
     variants                    its public backbones, one `BackboneSpec` each
     build(spec, size, frames)   the randomly initialised module of one variant
     kind, card_description      how error messages and the model card name it
+    feature_module              the module whose output is the dense map (timm's `feature_info` module)
+    patch_size | stride         the dense map's reduction: a token family's patch side (input sides must be
+                                multiples of it; the grid is side / patch), or a convolutional family's total
+                                stride (its stride-2 layers pad, so the map is side / stride rounded up);
+                                `grid_size` and `feature_info` follow from it
     check_image_size(...)       the input sides it takes (`min_image_size`, `patch_size`)
     dense_is_conv_map           dense features are a conv map (the fusion adapter adds encoder layers)
     cam_layer_name, cam_layer(grid)     where Grad-CAM takes its maps
@@ -89,6 +94,11 @@ class BackboneSpec:
         return max(1, round(self.resize_size * scale)), max(1, round(self.crop_size * scale))
 
 
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be imported, with the file and the reason in the message (raised by
+    `checkpoints.py` and by a family's `adapt_checkpoint`)."""
+
+
 @dataclass(frozen=True)
 class CheckpointLayout:
     """How a family's original checkpoint files hold its weights (read by `checkpoints.py`).
@@ -144,7 +154,10 @@ class Backbone(nn.Module):
     cam_layer_name: ClassVar[str] = ""  # under the backbone, e.g. `convnet.layer4[-1]`
     dense_is_conv_map: ClassVar[bool] = False  # dense = the cells of a conv feature map, not tokens
     min_image_size: ClassVar[int] = 32
-    patch_size: ClassVar[int | None] = None  # transformers take multiples of their patch size only
+    # The dense map (see the module docstring): the module that makes it and its reduction, one of the two.
+    feature_module: ClassVar[str] = ""
+    patch_size: ClassVar[int | None] = None  # token families: input sides are multiples of it
+    stride: ClassVar[int | None] = None  # convolutional families: the map is ceil(side / stride)
 
     embed_dim: int
     is_video: bool = False
@@ -178,14 +191,29 @@ class Backbone(nn.Module):
         """timm's name for the width of the pooled feature."""
         return self.embed_dim
 
+    @classmethod
+    def reduction(cls) -> int:
+        """Input pixels per cell of the dense map along each side: `patch_size` or `stride`."""
+        reduction = cls.patch_size or cls.stride
+        if not reduction:
+            raise NotImplementedError(
+                f"{cls.__name__} declares neither `patch_size` nor `stride`: declare one, or override "
+                "`grid_size` and `feature_info`"
+            )
+        return reduction
+
     @property
     def feature_info(self) -> list[dict]:
         """timm-style description of the dense map: the module that makes it, channels and reduction."""
-        raise NotImplementedError
+        return [{"module": self.feature_module, "num_chs": self.embed_dim, "reduction": self.reduction()}]
 
     def grid_size(self, image_size: int) -> tuple[int, int]:
-        """(h, w) of the dense features for a square input of side `image_size`."""
-        raise NotImplementedError
+        """(h, w) of the dense features for a square input of side `image_size`: side / patch for a token
+        family (whose sides `check_image_size` keeps to multiples), side / stride rounded up for a
+        convolutional one."""
+        reduction = self.reduction()
+        side = image_size // reduction if self.patch_size else -(-image_size // reduction)
+        return side, side
 
     def forward_features(self, x: Tensor) -> Tensor:
         """The family's native unpooled features of normalised input (timm's meaning; shape per family)."""
@@ -251,13 +279,6 @@ class Backbone(nn.Module):
 
 
 # -------------------------------------------------------------------------------------------------- helpers
-def ceil_halvings(size: int, times: int) -> int:
-    """`size` after `times` stride-2 layers that pad to keep ceil(size / 2) (ResNet's stem and stages)."""
-    for _ in range(times):
-        size = (size + 1) // 2
-    return size
-
-
 def trunc_normal_init(module: nn.Module) -> None:
     """ViT-style initialisation: truncated normal (std 0.02) linears, unit LayerNorms."""
     if isinstance(module, nn.Linear):

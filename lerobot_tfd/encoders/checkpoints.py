@@ -22,14 +22,19 @@ import safetensors.torch
 import torch
 from torch import Tensor, nn
 
-from lerobot_tfd.encoders.base import Backbone, BackboneSpec
+from lerobot_tfd.encoders.base import Backbone, BackboneSpec, CheckpointError
 from lerobot_tfd.encoders.registry import FAMILIES, get_family
 
+__all__ = [
+    "CheckpointError",
+    "ImportReport",
+    "describe_checkpoint",
+    "extract_backbone_state_dict",
+    "load_original_checkpoint",
+    "read_checkpoint_file",
+]
+
 logger = logging.getLogger(__name__)
-
-
-class CheckpointError(ValueError):
-    """A checkpoint file that cannot be imported, with the file and the reason in the message."""
 
 
 @dataclass
@@ -63,14 +68,15 @@ _FOREIGN = (
 
 
 def read_checkpoint_file(path: str | Path) -> Mapping:
-    """Read a checkpoint without executing it: `.safetensors` directly, anything else as a weights-only pickle."""
+    """Read a checkpoint without executing it: `.safetensors` directly, anything else as a weights-only
+    pickle."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"checkpoint file {path} does not exist")
     if path.is_dir():
         raise CheckpointError(
-            f"{path} is a directory; an original checkpoint is one file (for a saved TFDEncoder directory use "
-            "TFDEncoder.from_pretrained)"
+            f"{path} is a directory; an original checkpoint is one file (for a saved TFDEncoder directory "
+            "use TFDEncoder.from_pretrained)"
         )
     if path.suffix == ".safetensors":
         try:
@@ -81,9 +87,9 @@ def read_checkpoint_file(path: str | Path) -> Mapping:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:
         raise CheckpointError(
-            f"{path}: refused to unpickle it with weights_only=True -- it is either not a PyTorch checkpoint or it "
-            f"holds Python objects besides tensors ({str(e).splitlines()[0]}). If you trust the file, load it "
-            "yourself and re-save only its state dict with torch.save(state_dict, path)."
+            f"{path}: refused to unpickle it with weights_only=True -- it is either not a PyTorch checkpoint "
+            f"or it holds Python objects besides tensors ({str(e).splitlines()[0]}). If you trust the file, "
+            "load it yourself and re-save only its state dict with torch.save(state_dict, path)."
         ) from e
     except Exception as e:  # truncated zips, legacy pickles cut short, text files: each fails differently
         raise CheckpointError(
@@ -216,7 +222,8 @@ def load_original_checkpoint(
         raise CheckpointError(
             f"{path}: keys do not match backbone {spec.name!r} -- {len(missing)} missing "
             f"{missing[:8]}{' ...' if len(missing) > 8 else ''}, {len(unexpected)} unexpected "
-            f"{unexpected[:8]}{' ...' if len(unexpected) > 8 else ''}{hint}. Pass strict=False to load anyway."
+            f"{unexpected[:8]}{' ...' if len(unexpected) > 8 else ''}{hint}. Pass strict=False to load "
+            "anyway."
         )
     if missing or unexpected:
         logger.warning(

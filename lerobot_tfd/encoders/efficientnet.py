@@ -89,8 +89,8 @@ from lerobot_tfd.encoders.base import (
     Backbone,
     BackboneSpec,
     CamLayer,
+    CheckpointError,
     CheckpointLayout,
-    ceil_halvings,
 )
 from lerobot_tfd.integrity import check_hash
 
@@ -197,6 +197,8 @@ class EfficientNetLite(Backbone):
         foreign=("_fc.", "classifier."),  # the ImageNet classifier
     )
     cam_layer_name = "effnet.bn2"  # the final map: conv_head, BatchNorm and ReLU6
+    feature_module = cam_layer_name
+    stride = 32  # five stride-2 convs, each TensorFlow "same" (ceil(side / 2)): the map is side / 32, ceil
     dense_is_conv_map = True
 
     def __init__(self, variant: str = "tf_efficientnet_lite0") -> None:
@@ -217,7 +219,7 @@ class EfficientNetLite(Backbone):
             raise ValueError(
                 f"`image_size` must be at least {cls.min_image_size}, got {image_size} ({name!r} takes any "
                 f"side >= {cls.min_image_size}: its TensorFlow 'same' padding fits every size; the map is "
-                "side / 32, rounded up)"
+                f"side / {cls.stride}, rounded up)"
             )
 
     @classmethod
@@ -244,14 +246,6 @@ class EfficientNetLite(Backbone):
         return path
 
     # -------------------------------------------------------------------------------------------- features
-    @property
-    def feature_info(self) -> list[dict]:
-        return [{"module": self.cam_layer_name, "num_chs": self.embed_dim, "reduction": 32}]
-
-    def grid_size(self, image_size: int) -> tuple[int, int]:
-        side = ceil_halvings(image_size, 5)  # five stride-2 convs, each "same": ceil(side / 2)
-        return side, side
-
     def forward_features(self, x: Tensor) -> Tensor:
         """Normalised images (N, 3, H, W) -> the final map (N, 1280, h, w), timm's `forward_features`."""
         return self.effnet.forward_features(x)
@@ -309,8 +303,6 @@ def wheel_to_timm(state_dict: Mapping[str, Tensor]) -> tuple[dict[str, Tensor], 
     blocks cannot be told apart (indices with gaps, a stage whose later blocks change width, a block without
     its convolutions, two keys that would get the same name).
     """
-    from lerobot_tfd.encoders.checkpoints import CheckpointError  # checkpoints.py imports the registry
-
     blocks: dict[int, dict[str, Tensor]] = {}
     names: list[tuple[str, str]] = []  # (timm's key, the file's key)
     for key in state_dict:

@@ -7,10 +7,10 @@ attribute name is kept here so R3M's `module.convnet.*` keys load after strippin
 R3M's module takes float images in [0, 255] and normalises inside (`forward_r3m` reproduces that call);
 the package's `TFDEncoder` takes uint8 or [0, 1] images and hands this module normalised ones.
 
-Checkpoints imported (`checkpoint_layout`): R3M's own `~/.r3m/r3m_{18,34,50}/model.pt`, `torch.load(f)["r3m"]`,
-a DataParallel state dict with `module.convnet.*` keys plus a language head (`module.lang_enc.*`,
-`module.lang_rew.*`) that is dropped; the TFD authors' fine-tuned ResNet (`r3m88.pth`: flat,
-`module.video_model.*`, decoder keys dropped); a plain torchvision ResNet state dict (ImageNet weights;
+Checkpoints imported (`checkpoint_layout`): R3M's own `~/.r3m/r3m_{18,34,50}/model.pt`,
+`torch.load(f)["r3m"]`, a DataParallel state dict with `module.convnet.*` keys plus a language head
+(`module.lang_enc.*`, `module.lang_rew.*`) that is dropped; the TFD authors' fine-tuned ResNet (`r3m88.pth`:
+flat, `module.video_model.*`, decoder keys dropped); a plain torchvision ResNet state dict (ImageNet weights;
 `fc.*` dropped).
 """
 
@@ -29,7 +29,6 @@ from lerobot_tfd.encoders.base import (
     BackboneSpec,
     CamLayer,
     CheckpointLayout,
-    ceil_halvings,
 )
 
 _RESNETS = {18: torchvision.models.resnet18, 34: torchvision.models.resnet34, 50: torchvision.models.resnet50}
@@ -62,7 +61,10 @@ class R3MResNet(Backbone):
         foreign=("lang_enc.", "lang_rew."),
     )
     cam_layer_name = "convnet.layer4[-1]"  # the layer the paper's Grad-CAM used
-    dense_is_conv_map = True  # any side >= 32 (the default rule); the map is side / 32 (ceil)
+    feature_module = "convnet.layer4"
+    # conv1, maxpool, layer2, layer3, layer4 each halve, padded (ceil): any side >= 32, the map side / 32
+    stride = 32
+    dense_is_conv_map = True
 
     def __init__(self, depth: int = 18) -> None:
         super().__init__()
@@ -76,14 +78,6 @@ class R3MResNet(Backbone):
     @classmethod
     def build(cls, spec: BackboneSpec, image_size: int, num_frames: int) -> R3MResNet:
         return cls(**spec.arch)  # a ResNet takes any input size and no frame count
-
-    @property
-    def feature_info(self) -> list[dict]:
-        return [{"module": "convnet.layer4", "num_chs": self.embed_dim, "reduction": 32}]
-
-    def grid_size(self, image_size: int) -> tuple[int, int]:
-        side = ceil_halvings(image_size, 5)  # conv1, maxpool, layer2, layer3, layer4 each halve (ceil)
-        return side, side
 
     def forward_features(self, x: Tensor) -> Tensor:
         """Normalised images (N, 3, H, W) -> the layer4 map (N, C, h, w)."""

@@ -46,7 +46,6 @@ from lerobot_tfd.encoders.base import (
     trunc_normal_init,
 )
 
-PATCH_SIZE = 16
 _EGOVLP_REF = (
     "showlab/EgoVLP model/video_transformer.py; val transform Resize(256), CenterCrop(256), Resize(224)"
 )
@@ -138,7 +137,8 @@ class SpaceTimeTransformer(Backbone):
         markers=("blocks.0.attn.qkv.weight", "temporal_embed"),
     )
     cam_layer_name = "blocks[-1].norm1"  # as a ViT's, each frame encoded as a one-frame clip
-    patch_size = PATCH_SIZE
+    feature_module = "norm"  # the final norm over all tokens
+    patch_size = 16
     is_video = True
 
     def __init__(
@@ -150,17 +150,17 @@ class SpaceTimeTransformer(Backbone):
         num_frames: int = 16,
     ) -> None:
         super().__init__()
-        if img_size % PATCH_SIZE:
-            raise ValueError(f"`img_size` must be a multiple of the patch size {PATCH_SIZE}, got {img_size=}")
+        self.check_image_size(img_size, type(self).__name__)
         if num_frames < 1:
             raise ValueError(f"`num_frames` must be >= 1, got {num_frames=}")
         self.embed_dim = embed_dim
         self.img_size = img_size
         self.num_frames = num_frames
-        self.patches_per_frame = (img_size // PATCH_SIZE) ** 2
+        grid = self.grid_size(img_size)
+        self.patches_per_frame = grid[0] * grid[1]
 
         self.patch_embed = nn.Module()
-        self.patch_embed.proj = nn.Conv2d(3, embed_dim, kernel_size=PATCH_SIZE, stride=PATCH_SIZE)
+        self.patch_embed.proj = nn.Conv2d(3, embed_dim, kernel_size=self.patch_size, stride=self.patch_size)
         self.cls_token = nn.Parameter(torch.zeros(1, 1, embed_dim))
         self.pos_embed = nn.Parameter(torch.zeros(1, self.patches_per_frame + 1, embed_dim))
         self.temporal_embed = nn.Parameter(torch.zeros(1, num_frames, embed_dim))
@@ -179,13 +179,6 @@ class SpaceTimeTransformer(Backbone):
     @classmethod
     def build(cls, spec: BackboneSpec, image_size: int, num_frames: int) -> SpaceTimeTransformer:
         return cls(**spec.arch, img_size=image_size, num_frames=num_frames)
-
-    @property
-    def feature_info(self) -> list[dict]:
-        return [{"module": "norm", "num_chs": self.embed_dim, "reduction": PATCH_SIZE}]
-
-    def grid_size(self, image_size: int) -> tuple[int, int]:
-        return image_size // PATCH_SIZE, image_size // PATCH_SIZE
 
     def forward_features(self, x: Tensor) -> Tensor:
         """Normalised clips (B, T, 3, H, W) -> all tokens after the final norm (B, 1 + T*P, D)."""

@@ -32,7 +32,6 @@ from lerobot_tfd.encoders.base import (
     tokens_to_grid,
 )
 
-PATCH_SIZE = 16
 _MVP_REF = "ir413/mvp mvp/backbones/vit.py + model_zoo.py (ViT-L is the 256-pixel `vitl-256-mae-egosoup`)"
 
 
@@ -76,19 +75,19 @@ class MVPViT(Backbone):
         foreign=("mask_token",),
     )
     cam_layer_name = "vit.blocks[-1].norm1"  # the patch tokens entering the last block's attention
-    patch_size = PATCH_SIZE
+    feature_module = "vit.norm"  # the final norm: CLS and patch tokens
+    patch_size = 16
 
     def __init__(
         self, embed_dim: int = 384, depth: int = 12, num_heads: int = 12, img_size: int = 224
     ) -> None:
         super().__init__()
-        if img_size % PATCH_SIZE:
-            raise ValueError(f"`img_size` must be a multiple of the patch size {PATCH_SIZE}, got {img_size=}")
+        self.check_image_size(img_size, type(self).__name__)
         self.embed_dim = embed_dim
         self.img_size = img_size
         self.vit = VisionTransformer(
             img_size=img_size,
-            patch_size=PATCH_SIZE,
+            patch_size=self.patch_size,
             embed_dim=embed_dim,
             depth=depth,
             num_heads=num_heads,
@@ -102,13 +101,6 @@ class MVPViT(Backbone):
     @classmethod
     def build(cls, spec: BackboneSpec, image_size: int, num_frames: int) -> MVPViT:
         return cls(**spec.arch, img_size=image_size)
-
-    @property
-    def feature_info(self) -> list[dict]:
-        return [{"module": "vit.norm", "num_chs": self.embed_dim, "reduction": PATCH_SIZE}]
-
-    def grid_size(self, image_size: int) -> tuple[int, int]:
-        return image_size // PATCH_SIZE, image_size // PATCH_SIZE
 
     def forward_features(self, x: Tensor) -> Tensor:
         """Normalised images (N, 3, H, W) -> all tokens after the final norm (N, 1 + P, D), CLS first."""

@@ -56,13 +56,9 @@ def test_shapes_at_standard_size(name):
     spec = get_backbone_spec(name)
     encoder = TFDEncoder.from_backbone(name, num_frames=2)
     assert encoder.image_size == spec.input_size
-    expected_grid = {
-        "r3m": (7, 7),
-        "mvp": (spec.input_size // 16,) * 2,
-        "egovlp": (14, 14),
-        "imagenet": (-(-spec.input_size // 32),) * 2,  # EfficientNet-Lite: 7, 8, 9 at 224, 240, 260
-    }[spec.family]
-    assert encoder.grid_size == expected_grid
+    # R3M and EfficientNet-Lite: a side / 32 map rounded up (7, 8, 9 at 224, 240, 260); ViTs: side / 16
+    reduction = encoder.backbone.feature_info[0]["reduction"]
+    assert encoder.grid_size == (math.ceil(spec.input_size / reduction),) * 2
     _check_features(encoder, spec.input_size, frames=2)
 
 
@@ -152,7 +148,7 @@ def test_vit_matches_timm_exactly():
     assert torch.equal(dense, tokens[:, 1:])
 
 
-# ------------------------------------------------------------------------------------------------- TimeSformer
+# ------------------------------------------------------------------------------------------------ TimeSformer
 def _naive_spacetime(model: SpaceTimeTransformer, x: torch.Tensor) -> torch.Tensor:
     """Frozen-in-Time, written token by token from the paper's description (no rearranges, no SDPA)."""
     b, t = x.shape[:2]

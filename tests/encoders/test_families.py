@@ -1,18 +1,24 @@
-"""Each backbone family carries its own knowledge; the registry, the checkpoint import and the CAM only ask it."""
+"""Each backbone family carries its own knowledge; the registry, the checkpoint import and the CAM only ask
+it."""
 
 from __future__ import annotations
+
+import importlib
+import inspect
+import pkgutil
+import re
 
 import pytest
 import torch
 from torch import Tensor, nn
 
+import lerobot_tfd.encoders
 from lerobot_tfd.encoders import (
     BACKBONES,
     FAMILIES,
     Backbone,
     BackboneSpec,
     CheckpointLayout,
-    EfficientNetLite,
     MVPViT,
     R3MResNet,
     SpaceTimeTransformer,
@@ -33,6 +39,8 @@ class _Toy(Backbone):
     card_description = "A toy backbone"
     checkpoint_layout = CheckpointLayout(target_prefix="net.", markers=("toy_stem.weight",))
     cam_layer_name = "net"
+    feature_module = "net"
+    stride = 8  # grid_size and feature_info follow
     dense_is_conv_map = True
 
     def __init__(self, width: int = 4) -> None:
@@ -44,9 +52,6 @@ class _Toy(Backbone):
     def build(cls, spec: BackboneSpec, image_size: int, num_frames: int) -> _Toy:
         return cls(**spec.arch)
 
-    def grid_size(self, image_size: int) -> tuple[int, int]:
-        return image_size // 8, image_size // 8
-
     def encode_frames(self, x: Tensor) -> tuple[Tensor, Tensor]:
         fmap = self.net(x)
         return fmap.mean(dim=(2, 3)), fmap.flatten(2).transpose(1, 2)
@@ -55,16 +60,30 @@ class _Toy(Backbone):
         return self.net, None, self.cam_layer_name
 
 
+def _families_defined_in_the_package() -> list[type[Backbone]]:
+    """Every `Backbone` subclass that a module of `lerobot_tfd.encoders` defines."""
+    found = []
+    for info in pkgutil.iter_modules(lerobot_tfd.encoders.__path__, "lerobot_tfd.encoders."):
+        module = importlib.import_module(info.name)
+        found += [
+            obj
+            for _, obj in inspect.getmembers(module, inspect.isclass)
+            if issubclass(obj, Backbone) and obj is not Backbone and obj.__module__ == module.__name__
+        ]
+    return found
+
+
 def test_the_registry_is_built_from_the_families():
-    assert [f.family for f in FAMILIES] == ["r3m", "mvp", "egovlp", "imagenet"]
+    defined = _families_defined_in_the_package()
+    assert len(defined) >= 4 and sorted(FAMILIES, key=str) == sorted(defined, key=str)  # none left out
     assert list(BACKBONES) == [spec.name for family in FAMILIES for spec in family.variants]
     for family in FAMILIES:
         assert get_family(family.family) is family
         assert family.kind and family.card_description and family.cam_layer_name
         assert all(spec.family == family.family for spec in family.variants)
-    assert [f for f in FAMILIES if f.dense_is_conv_map] == [R3MResNet, EfficientNetLite]
+    names = ", ".join(f.family for f in FAMILIES)
     with pytest.raises(
-        ValueError, match=r"Unknown backbone family 'vgg'; expected one of: r3m, mvp, egovlp, imagenet"
+        ValueError, match=rf"Unknown backbone family 'vgg'; expected one of: {re.escape(names)}$"
     ):
         get_family("vgg")
 
@@ -103,6 +122,58 @@ def test_image_size_rules_are_the_families():
         SpaceTimeTransformer.check_image_size(40, "egovlp-timesformer")
     with pytest.raises(ValueError, match=r"`image_size` must be at least 32, got 16"):
         TFDEncoder("r3m-resnet18", image_size=16)
+
+
+def _sides(family: type[Backbone]) -> tuple[int, ...]:
+    """Input sides a family takes, odd ones included where it allows them."""
+    p = family.patch_size
+    return (2 * p, 3 * p) if p else (family.min_image_size + 1, 70)
+
+
+@pytest.mark.parametrize("family", FAMILIES, ids=[f.family for f in FAMILIES])
+def test_the_declared_geometry_is_what_the_network_computes(family):
+    """The base class derives `grid_size` and `feature_info` from `patch_size` / `stride` and
+    `feature_module`; the real network agrees: the module named makes the dense features, of that width and
+    grid."""
+    spec = family.variants[0]
+    for side in _sides(family):
+        family.check_image_size(side, spec.name)
+        backbone = family.build(spec, side, 1).eval()
+        (info,) = backbone.feature_info
+        assert info["reduction"] == (family.patch_size or family.stride)
+        made = []
+        module = backbone.get_submodule(info["module"])
+        hook = module.register_forward_hook(lambda _module, _input, output, made=made: made.append(output))
+        with torch.no_grad():
+            _, dense = backbone.encode_frames(torch.rand(1, 3, side, side))
+        hook.remove()
+        (out,) = made
+        h, w = backbone.grid_size(side)
+        assert dense.shape == (1, h * w, info["num_chs"]) and info["num_chs"] == backbone.embed_dim, side
+        if family.dense_is_conv_map:  # the cells of a conv map: ceil(side / stride) a side
+            assert out.shape == (1, info["num_chs"], h, w) and h == w == -(-side // family.stride), side
+        else:  # tokens: a prefix (CLS) and one per patch
+            assert out.shape[0] == 1 and out.shape[2] == info["num_chs"], side
+            assert out.shape[1] > h * w == (side // family.patch_size) ** 2, side
+
+
+def test_a_token_family_refuses_a_side_that_is_not_a_multiple_of_its_patch():
+    token_families = [f for f in FAMILIES if f.patch_size]
+    assert token_families
+    for family in token_families:
+        side = 2 * family.patch_size + 1
+        with pytest.raises(
+            ValueError, match=rf"multiple of the patch size {family.patch_size} for '{family.__name__}'"
+        ):
+            family.build(family.variants[0], side, 1)  # the module itself, not only TFDEncoder, checks
+
+
+def test_a_family_that_declares_no_reduction_says_what_to_declare():
+    class Bare(Backbone):
+        embed_dim = 4
+
+    with pytest.raises(NotImplementedError, match=r"Bare declares neither `patch_size` nor `stride`"):
+        Bare().grid_size(64)
 
 
 @pytest.mark.parametrize("order", ["registry", "reversed"])
