@@ -13,6 +13,7 @@ and never touches the network for a local directory.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import inspect
 import json
@@ -30,6 +31,7 @@ from huggingface_hub.errors import (
     LocalEntryNotFoundError,
     RepositoryNotFoundError,
 )
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_model
 from torch import Tensor, nn
 
@@ -37,7 +39,7 @@ from lerobot_tfd.encoders.base import ClipFeatures
 from lerobot_tfd.encoders.card import render_encoder_card
 from lerobot_tfd.encoders.checkpoints import ImportReport, load_original_checkpoint
 from lerobot_tfd.encoders.preprocess import ImagePreprocessor
-from lerobot_tfd.encoders.registry import build_backbone, get_backbone_spec, get_family
+from lerobot_tfd.encoders.registry import BACKBONES, build_backbone, get_backbone_spec, get_family
 from lerobot_tfd.integrity import HASH_KEY, check_hash, load_safetensors, read_json, sha256_file
 
 __all__ = ["CONFIG_FORMAT", "RANDOM_WEIGHTS", "TFDEncoder", "build_backbone"]
@@ -46,6 +48,9 @@ logger = logging.getLogger(__name__)
 
 CONFIG_FORMAT = 1
 RANDOM_WEIGHTS = "random"  # `from_backbone(name, weights=RANDOM_WEIGHTS)`: random initialisation, any family
+
+Shapes = dict[str, tuple[int, ...]]  # a state dict's tensor shapes by key
+_SIZE_WORDS = {"image_size": "image size", "num_frames": "frame count"}
 
 
 class TFDEncoder(
@@ -151,7 +156,8 @@ class TFDEncoder(
 
     @property
     def grid_size(self) -> tuple[int, int]:
-        """(h, w) of the dense features at this encoder's image size (7x7 for a ResNet or 14x14 for a ViT at 224)."""
+        """(h, w) of the dense features at this encoder's image size (7x7 for a ResNet or 14x14 for a ViT at
+        224)."""
         return self.backbone.grid_size(self.image_size)
 
     @property
@@ -190,7 +196,8 @@ class TFDEncoder(
 
     # ---------------------------------------------------------------------------------------------- saving
     def constructor_args(self) -> dict[str, Any]:
-        """The arguments that rebuild this encoder's architecture (and provenance) with `TFDEncoder(**args)`."""
+        """The arguments that rebuild this encoder's architecture (and provenance) with
+        `TFDEncoder(**args)`."""
         return {
             "backbone": self.backbone_name,
             "image_size": self.image_size,
@@ -217,9 +224,10 @@ class TFDEncoder(
         }
 
     def identity(self) -> dict[str, Any]:
-        """What makes this encoder's embeddings what they are: backbone, image size, preprocessing and a hash of
-        the weights (SHA-256 over every tensor of the state dict, by name). Two encoders with the same identity
-        give the same embedding of the same image; `lerobot-tfd-embed` records it, `tfd_bc` compares it."""
+        """What makes this encoder's embeddings what they are: backbone, image size, preprocessing and a hash
+        of the weights (SHA-256 over every tensor of the state dict, by name). Two encoders with the same
+        identity give the same embedding of the same image; `lerobot-tfd-embed` records it, `tfd_bc` compares
+        it."""
         digest = hashlib.sha256()
         for name, tensor in sorted(self.state_dict().items()):
             digest.update(name.encode())
@@ -237,8 +245,8 @@ class TFDEncoder(
         }
 
     def _save_pretrained(self, save_directory: Path) -> None:
-        """Weights, config.json (with the weights' content hash) and the model card (written here, so the mixin
-        keeps ours)."""
+        """Weights, config.json (with the weights' content hash) and the model card (written here, so the
+        mixin keeps ours)."""
         weights = save_directory / constants.SAFETENSORS_SINGLE_FILE
         save_model(self, str(weights))
         config = self.config_dict() | {HASH_KEY: sha256_file(weights)}
@@ -269,14 +277,20 @@ class TFDEncoder(
     ) -> TFDEncoder:
         """A saved encoder from a local directory or a Hub repo id (offline: from the local Hub cache).
 
-        `config.json` and `model.safetensors` are checked before anything is built: valid JSON naming a known
-        backbone with valid sizes, and weights whose content hash is the one the config records (saved encoders
-        without a hash -- from before it existed -- get the structural checks only). `strict` refuses weights
-        with missing or unexpected keys.
+        `config.json` and `model.safetensors` are checked before the weights are loaded: valid JSON naming a
+        known backbone with valid sizes; tensors that fit the encoder it describes (weights of another
+        backbone, image size or frame count are refused naming both); and a content hash that is the one the
+        config records (saved encoders without a hash -- from before it existed -- get the structural checks
+        only). `strict` refuses weights with missing or unexpected keys.
         """
         name = str(pretrained_model_name_or_path)
-        hub = dict(revision=revision, cache_dir=cache_dir, force_download=force_download,
-                   local_files_only=local_files_only, token=token)  # fmt: skip
+        hub = {
+            "revision": revision,
+            "cache_dir": cache_dir,
+            "force_download": force_download,
+            "local_files_only": local_files_only,
+            "token": token,
+        }
         config_path = _resolve_file(name, constants.CONFIG_NAME, hub)
         weights_path = _resolve_file(name, constants.SAFETENSORS_SINGLE_FILE, hub)
         config = read_json(config_path, "TFDEncoder config")
@@ -287,12 +301,17 @@ class TFDEncoder(
             model = cls(**args)
         except (TypeError, ValueError) as e:
             raise ValueError(f"{config_path}: {e}") from e
+        _check_weights_fit(model, weights_path, config_path, strict)  # before the hash: says more
         check_hash(weights_path, config.get(HASH_KEY), f"its {config_path}")
         result = model.load_state_dict(load_safetensors(weights_path, map_location), strict=False)
-        if strict and (result.missing_keys or result.unexpected_keys):
-            raise ValueError(
-                f"{weights_path}: weights do not match a {model.backbone_name} encoder -- missing "
-                f"{result.missing_keys[:8]}, unexpected {result.unexpected_keys[:8]}"
+        if result.missing_keys or result.unexpected_keys:  # strict=False: `_check_weights_fit` let them by
+            logger.warning(
+                "Non-strict load of %s: %d missing keys %s, %d unexpected keys %s",
+                weights_path,
+                len(result.missing_keys),
+                result.missing_keys[:8],
+                len(result.unexpected_keys),
+                result.unexpected_keys[:8],
             )
         model.to(map_location)
         model.eval()
@@ -302,6 +321,92 @@ class TFDEncoder(
         return f"backbone={self.backbone_name!r}, image_size={self.image_size}, embed_dim={self.embed_dim}"
 
 
+def _check_weights_fit(model: TFDEncoder, weights_path: Path, config_path: Path, strict: bool) -> None:
+    """Refuse (`ValueError`) weights whose tensors do not fit the encoder `config_path` describes, before they
+    are loaded, naming what differs: the backbone the weights are of ("config.json says r3m-resnet50, the
+    weights are r3m-resnet18"), another image size or frame count, or else the keys and shapes. Missing or
+    unexpected keys alone pass unless `strict`. A header that cannot be read passes too: the hash check and
+    the load name the damage."""
+    have = _header_shapes(weights_path)
+    want = {key: tuple(value.shape) for key, value in model.state_dict().items()}
+    if have is None or have == want:
+        return
+    name, size, frames = model.backbone_name, model.image_size, model.num_frames
+    undo = "Restore the config.json saved with these weights, or save the encoder again"
+    others = [n for n in BACKBONES if n != name and _encoder_shapes(n, size, frames) == have]
+    if others:
+        raise ValueError(
+            f"{config_path} says {name}, the weights are {' or '.join(others)}: {weights_path} holds the "
+            f"tensors of backbone {others[0]!r}. {undo}"
+        )
+    for other in (name, *(n for n in BACKBONES if n != name)):  # the config's own backbone first
+        if fit := _fit_at_another_size(have, other, size, frames):
+            fields, differ = fit
+            said = ", ".join(f"{f}={getattr(model, f)}" for f in fields) if other == name else name
+            what = " and ".join(_SIZE_WORDS[f] for f in fields)
+            raise ValueError(
+                f"{config_path} says {said}, the weights are {other} of another {what} ({differ}). {undo}"
+            )
+    missing, unexpected = sorted(want.keys() - have.keys()), sorted(have.keys() - want.keys())
+    reshaped = sorted(k for k in have.keys() & want.keys() if have[k] != want[k])
+    if reshaped or strict:
+        shapes = ", ".join(f"{k}: {have[k]} in the file, {want[k]} here" for k in reshaped[:5])
+        raise ValueError(
+            f"{weights_path}: the weights do not fit the {name} encoder {config_path} describes (image_size="
+            f"{size}, num_frames={frames}) -- other shapes: {len(reshaped)} [{shapes}], missing: "
+            f"{len(missing)} {missing[:8]}, unexpected: {len(unexpected)} {unexpected[:8]}"
+            + ("" if reshaped else ". Pass strict=False to load the tensors that fit")
+        )
+
+
+def _fit_at_another_size(have: Shapes, name: str, size: int, frames: int) -> tuple[list[str], str] | None:
+    """Whether weights with the tensor shapes `have` are backbone `name`'s at another image size or frame
+    count than (`size`, `frames`): the same keys, and only tensors that change with those differ. Returns the
+    fields they disagree with (`image_size`, `num_frames`) and the tensors that differ, or None."""
+    at_config = _encoder_shapes(name, size, frames)
+    if at_config is None or at_config.keys() != have.keys():
+        return None
+    differ = [k for k in sorted(have) if have[k] != at_config[k]]
+    moved_by: dict[str, set[str]] = {}  # a config field -> the differing tensors that change with it
+    for field, shapes in (
+        ("image_size", _encoder_shapes(name, 2 * size, frames)),
+        ("num_frames", _encoder_shapes(name, size, frames + 1)),
+    ):
+        if moved := {k for k in differ if shapes is not None and shapes[k] != at_config[k]}:
+            moved_by[field] = moved
+    if not moved_by or set().union(*moved_by.values()) != set(differ):
+        return None
+    at = ", ".join(
+        f"{field}={value}"
+        for field, value in (("image_size", size), ("num_frames", frames))
+        if field in moved_by
+    )
+    shown = "; ".join(f"{k} is {have[k]} in the file, {at_config[k]} at {at}" for k in differ[:3])
+    return list(moved_by), shown + ("; ..." if len(differ) > 3 else "")
+
+
+@functools.cache
+def _encoder_shapes(name: str, image_size: int, num_frames: int) -> Shapes | None:
+    """The state-dict shapes of a `TFDEncoder(name, image_size, num_frames)`, built on the meta device (no
+    memory, no weights); None when the backbone cannot run at that size."""
+    try:
+        with torch.device("meta"):
+            encoder = TFDEncoder(name, image_size=image_size, num_frames=num_frames)
+    except ValueError:
+        return None
+    return {key: tuple(value.shape) for key, value in encoder.state_dict().items()}
+
+
+def _header_shapes(path: Path) -> Shapes | None:
+    """The tensor shapes a safetensors file's header lists, without reading the tensors; None when the header
+    cannot be read."""
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            return {key: tuple(f.get_slice(key).get_shape()) for key in f.keys()}
+    except SafetensorError:
+        return None
+
+
 def _positive_int(value: Any, name: str) -> int:
     if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value <= 0:
         raise ValueError(f"`{name}` must be a positive integer, got {value!r}")
@@ -309,7 +414,8 @@ def _positive_int(value: Any, name: str) -> int:
 
 
 def _resolve_file(name: str, filename: str, hub: dict[str, Any]) -> Path:
-    """`filename` of a saved encoder: in the local directory `name`, or from the Hub repo `name` (or its cache)."""
+    """`filename` of a saved encoder: in the local directory `name`, or from the Hub repo `name` (or its
+    cache)."""
     if os.path.isdir(name):
         path = Path(name) / filename
         if not path.is_file():
@@ -319,8 +425,8 @@ def _resolve_file(name: str, filename: str, hub: dict[str, Any]) -> Path:
         return Path(hf_hub_download(repo_id=name, filename=filename, **hub))
     except (LocalEntryNotFoundError, EntryNotFoundError, RepositoryNotFoundError) as e:
         raise FileNotFoundError(
-            f"TFDEncoder {name!r}: no such local directory, and its {filename} is neither on the Hub nor in the "
-            f"local Hub cache ({type(e).__name__}: {str(e).splitlines()[0]})"
+            f"TFDEncoder {name!r}: no such local directory, and its {filename} is neither on the Hub nor in "
+            f"the local Hub cache ({type(e).__name__}: {str(e).splitlines()[0]})"
         ) from e
     except HFValidationError as e:
         raise FileNotFoundError(

@@ -1,9 +1,11 @@
-"""TFDEncoder: input handling, clear errors, exact save/load, and the Hub paths (offline cache, upload boundary)."""
+"""TFDEncoder: input handling, clear errors, exact save/load, and the Hub paths (offline cache, upload
+boundary)."""
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -14,6 +16,8 @@ from huggingface_hub import HfApi
 from safetensors.torch import load_file, save_file
 
 from lerobot_tfd import TFDEncoder
+from lerobot_tfd.encoders.tfd_encoder import _encoder_shapes, _fit_at_another_size
+from lerobot_tfd.integrity import IntegrityError, sha256_file
 from tests.hub_cache import add_to_hub_cache
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -147,24 +151,87 @@ def test_loading_is_strict(tmp_path, r18):
     r18.save_pretrained(tmp_path / "enc")
     weights = tmp_path / "enc" / "model.safetensors"
     state = load_file(weights)
-    state.pop("backbone.convnet.fc.weight", None)
     dropped = next(k for k in state if k.endswith("layer4.1.bn2.weight"))
     del state[dropped]
+    state["backbone.convnet.fc.weight"] = torch.zeros(10, 512)  # a classifier the encoder does not have
     save_file(state, weights)
     config = json.loads((tmp_path / "enc" / "config.json").read_text())
     del config["weights_sha256"]  # as saved before weights carried a hash: only the structural checks apply
     (tmp_path / "enc" / "config.json").write_text(json.dumps(config))
-    with pytest.raises(ValueError, match=rf"do not match a r3m-resnet18 encoder -- missing \['{dropped}'\]"):
+    with pytest.raises(
+        ValueError,
+        match=rf"model\.safetensors: the weights do not fit the r3m-resnet18 encoder .*config\.json "
+        rf"describes \(image_size=64, num_frames=16\) -- other shapes: 0 \[\], missing: 1 \['{dropped}'\], "
+        r"unexpected: 1 \['backbone.convnet.fc.weight'\]. Pass strict=False",
+    ):
         TFDEncoder.from_pretrained(tmp_path / "enc")
-    assert TFDEncoder.from_pretrained(tmp_path / "enc", strict=False).backbone_name == "r3m-resnet18"
+    loaded = TFDEncoder.from_pretrained(tmp_path / "enc", strict=False)
+    assert torch.equal(loaded.state_dict()[dropped], TFDEncoder("r3m-resnet18").state_dict()[dropped])  # init
+    key = "backbone.convnet.layer4.1.bn1.weight"
+    assert torch.equal(loaded.state_dict()[key], state[key])
+
+    state[key] = torch.ones(256)  # a tensor of another shape is refused, strict or not
+    save_file(state, weights)
+    with pytest.raises(ValueError, match=rf"other shapes: 1 \[{key}: \(256,\) in the file, \(512,\) here\]"):
+        TFDEncoder.from_pretrained(tmp_path / "enc", strict=False)
+
+
+def _saved(tmp_path: Path, encoder: TFDEncoder, name: str) -> tuple[Path, dict]:
+    encoder.save_pretrained(tmp_path / name)
+    return tmp_path / name, json.loads((tmp_path / name / "config.json").read_text())
+
+
+def test_weights_of_another_backbone_are_refused_naming_both(tmp_path, r18):
+    """config.json edited to another backbone (its hash still that of the weights), or another encoder's
+    weights copied in (the hash then differs too): refused naming what the config says and what the weights
+    are, not a state-dict size mismatch."""
+    directory, config = _saved(tmp_path, r18, "enc")
+    (directory / "config.json").write_text(json.dumps(config | {"backbone": "r3m-resnet50"}))
+    with pytest.raises(ValueError, match=r"config\.json says r3m-resnet50, the weights are r3m-resnet18: "):
+        TFDEncoder.from_pretrained(directory)
+
+    lite0 = TFDEncoder.from_backbone("imagenet-efficientnet-lite0", weights="random", image_size=64)
+    other, _ = _saved(tmp_path, lite0, "lite0")
+    shutil.copyfile(tmp_path / "enc" / "model.safetensors", other / "model.safetensors")
+    with pytest.raises(
+        ValueError, match=r"config\.json says imagenet-efficientnet-lite0, the weights are r3m-resnet18: "
+    ):
+        TFDEncoder.from_pretrained(other)
+
+
+def test_weights_of_another_image_size_are_refused_naming_the_size(tmp_path):
+    vit = TFDEncoder.from_backbone("mvp-vits16", image_size=64)
+    directory, config = _saved(tmp_path, vit, "enc")
+    (directory / "config.json").write_text(json.dumps(config | {"image_size": 32}))
+    with pytest.raises(
+        ValueError,
+        match=r"config\.json says image_size=32, the weights are mvp-vits16 of another image size "
+        r"\(backbone\.vit\.pos_embed is \(1, 17, 384\) in the file, \(1, 5, 384\) at image_size=32\)",
+    ):
+        TFDEncoder.from_pretrained(directory)
+    (directory / "config.json").write_text(json.dumps(config | {"backbone": "mvp-vitb16", "image_size": 32}))
+    with pytest.raises(
+        ValueError, match=r"config\.json says mvp-vitb16, the weights are mvp-vits16 of another image size"
+    ):
+        TFDEncoder.from_pretrained(directory)
+
+
+def test_a_frame_count_that_is_not_the_weights_is_named():
+    """The TimeSformer's `temporal_embed` follows `num_frames` (its shapes only: a real file is 340 MB)."""
+    have = _encoder_shapes("egovlp-timesformer", 32, 4)
+    assert _fit_at_another_size(have, "egovlp-timesformer", 32, 8) == (
+        ["num_frames"],
+        "backbone.temporal_embed is (1, 4, 768) in the file, (1, 8, 768) at num_frames=8",
+    )
+    both = _fit_at_another_size(have, "egovlp-timesformer", 64, 8)
+    assert both is not None and both[0] == ["image_size", "num_frames"]
+    assert _fit_at_another_size(have, "mvp-vitb16", 32, 4) is None  # other keys: not the same backbone
 
 
 def test_damaged_truncated_or_invalid_files_are_named(tmp_path, r18):
     """A saved encoder's weights carry their content hash: 4 KiB overwritten in place (same length, would load
     and give NaN) or a truncated file is refused naming the file; a config that is not JSON, or holds a bad
     value, is named too."""
-    from lerobot_tfd.integrity import IntegrityError, sha256_file
-
     r18.save_pretrained(tmp_path / "enc")
     weights, config_path = tmp_path / "enc" / "model.safetensors", tmp_path / "enc" / "config.json"
     config = json.loads(config_path.read_text())
