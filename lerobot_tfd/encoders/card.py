@@ -43,6 +43,11 @@ def render_encoder_card(card_yaml: str, config: dict[str, Any]) -> str:
     """Markdown model card for an encoder whose `config.json` is `config`."""
     description = get_family(get_backbone_spec(config["backbone"]).family).card_description
     pre = config["preprocessing"]
+    side = f"{pre['image_size']}x{pre['image_size']}"
+    preprocessing = (
+        f"shorter side to {pre['resize_shorter_side']}, centre crop {pre['center_crop']}, {side}, mean "
+        f"{pre['mean']}, std {pre['std']} (skipped resize when the input is already {side})"
+    )
     source = config.get("source_checkpoint") or "none (random initialisation)"
     return f"""---
 {card_yaml}
@@ -58,7 +63,7 @@ A visual encoder for robot learning, packaged by [lerobot_tfd](https://github.co
 | backbone | `{config["backbone"]}` |
 | embedding width D | {config["embed_dim"]} |
 | input | {pre["input"]} |
-| preprocessing | shorter side to {pre["resize_shorter_side"]}, centre crop {pre["center_crop"]}, {pre["image_size"]}x{pre["image_size"]}, mean {pre["mean"]}, std {pre["std"]} (skipped resize when the input is already {pre["image_size"]}x{pre["image_size"]}) |
+| preprocessing | {preprocessing} |
 | source checkpoint | `{source}` |
 
 ## How it was trained
@@ -71,7 +76,7 @@ A visual encoder for robot learning, packaged by [lerobot_tfd](https://github.co
 from lerobot_tfd import TFDEncoder
 
 encoder = TFDEncoder.from_pretrained("<this repo id or directory>")
-embeddings = encoder(images)            # (B, {config["embed_dim"]}); images uint8 or float in [0, 1], CHW or HWC
+embeddings = encoder(images)            # (B, {config["embed_dim"]}); uint8 or [0, 1] float images, CHW or HWC
 features = encoder.encode_clips(clips)  # per-frame (B, T, D), dense (B, T, P, D), clip (B, D)
 ```
 

@@ -12,7 +12,8 @@ _HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
 
 
 def encoder_directory(path: Path) -> Path | None:
-    """The saved-TFDEncoder directory at or inside `path` (a `lerobot-tfd-train` output keeps it in `encoder/`)."""
+    """The saved-TFDEncoder directory at or inside `path` (a `lerobot-tfd-train` output keeps it in
+    `encoder/`)."""
     for candidate in (path, path / "encoder"):
         if (candidate / "config.json").is_file() and (candidate / "model.safetensors").is_file():
             return candidate
@@ -58,33 +59,33 @@ def load_encoder(
     if spec in BACKBONES:
         if require_weights and weights is None and not has_installed_weights(spec):
             raise MissingWeightsError(
-                f"backbone {spec!r} has no pretrained weights installed and `{weights_option}` names none: the "
-                f"encoder would be a randomly initialised network. Pass `--{weights_option}=<its original "
-                f"checkpoint>` (e.g. R3M's model.pt), `--{weights_option}={RANDOM_WEIGHTS}` if a random encoder is "
-                "what you want, or an encoder with weights: a pretrained backbone (imagenet-efficientnet-lite0), "
-                "a saved TFDEncoder directory or a Hub id"
+                f"backbone {spec!r} has no pretrained weights installed and `{weights_option}` names none: "
+                f"the encoder would be a randomly initialised network. Pass `--{weights_option}=<its "
+                f"original checkpoint>` (e.g. R3M's model.pt), `--{weights_option}={RANDOM_WEIGHTS}` if a "
+                "random encoder is what you want, or an encoder with weights: a pretrained backbone "
+                "(imagenet-efficientnet-lite0), a saved TFDEncoder directory or a Hub id"
             )
         return TFDEncoder.from_backbone(spec, weights=weights, image_size=image_size)
     if weights is not None:
         raise ValueError(
-            f"`encoder_weights` ({weights}) imports an original checkpoint into a backbone; `encoder` must then "
-            f"be a backbone name ({', '.join(BACKBONES)}), not {spec!r}"
+            f"`encoder_weights` ({weights}) imports an original checkpoint into a backbone; `encoder` must "
+            f"then be a backbone name ({', '.join(BACKBONES)}), not {spec!r}"
         )
     path = Path(spec).expanduser()
     if path.is_dir():
         directory = encoder_directory(path)
         if directory is None:
             raise ValueError(
-                f"`encoder` directory {path} holds no saved TFDEncoder (config.json + model.safetensors, at its top "
-                "or in encoder/)"
+                f"`encoder` directory {path} holds no saved TFDEncoder (config.json + model.safetensors, at "
+                "its top or in encoder/)"
             )
         encoder = TFDEncoder.from_pretrained(directory)
     elif _HUB_ID.match(spec) and not path.exists():
         encoder = TFDEncoder.from_pretrained(spec)
     else:
         raise ValueError(
-            f"`encoder` {spec!r} is neither a backbone name ({', '.join(BACKBONES)}), nor an existing directory, "
-            "nor a Hub repo id (namespace/name)"
+            f"`encoder` {spec!r} is neither a backbone name ({', '.join(BACKBONES)}), nor an existing "
+            "directory, nor a Hub repo id (namespace/name)"
         )
     if image_size is not None and image_size != encoder.image_size:
         raise ValueError(

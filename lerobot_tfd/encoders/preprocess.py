@@ -91,13 +91,14 @@ class ImagePreprocessor(nn.Module):
                 raise ValueError("`images` contain NaN values; expected float images in [0, 1]")
             if lo < -FLOAT_RANGE_SLACK:
                 raise ValueError(
-                    f"`images` are float with values down to {lo:.3g}; expected [0, 1] -- the encoder normalises "
-                    "itself, so pass unnormalised images (set LeRobot's VISUAL normalisation to IDENTITY)"
+                    f"`images` are float with values down to {lo:.3g}; expected [0, 1] -- the encoder "
+                    "normalises itself, so pass unnormalised images (set LeRobot's VISUAL normalisation to "
+                    "IDENTITY)"
                 )
             if hi > 1.0 + FLOAT_RANGE_SLACK:
                 raise ValueError(
-                    f"`images` are float with values up to {hi:.3g}; expected [0, 1] -- pass uint8 for [0, 255] "
-                    "images, or divide by 255"
+                    f"`images` are float with values up to {hi:.3g}; expected [0, 1] -- pass uint8 for "
+                    "[0, 255] images, or divide by 255"
                 )
         x = x.to(self.scale.dtype)
         size = self.image_size

@@ -1,4 +1,5 @@
-"""Original checkpoints, written here in their published layouts, import strictly and give the original outputs."""
+"""Original checkpoints, written here in their published layouts, import strictly and give the original
+outputs."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 import torchvision
+from safetensors.torch import save_file
 from timm.models.vision_transformer import VisionTransformer
 from torch import nn
 from torchvision import transforms
@@ -318,8 +320,6 @@ def test_pickles_are_never_executed(tmp_path):
 
 
 def test_safetensors_state_dicts_are_accepted(tmp_path):
-    from safetensors.torch import save_file
-
     net = _torchvision_resnet(18)
     save_file({k: v.contiguous() for k, v in net.state_dict().items()}, tmp_path / "resnet18.safetensors")
     encoder = TFDEncoder.from_backbone("r3m-resnet18", weights=tmp_path / "resnet18.safetensors").eval()

@@ -19,6 +19,7 @@ from PIL import Image
 from sklearn.datasets import load_sample_image
 from torchvision.models import ResNet18_Weights
 
+from lerobot_tfd.analysis.cam import compute_cams
 from lerobot_tfd.encoders import (
     CheckpointError,
     EfficientNetLite,
@@ -186,8 +187,6 @@ def test_cam_layer_is_the_final_map(lite0):
         fmap = lite0.backbone.forward_features(x)
     handle.remove()
     assert torch.equal(seen[0], fmap)
-
-    from lerobot_tfd.analysis.cam import compute_cams
 
     encoder = TFDEncoder.from_backbone(LITE0, image_size=64)
     images = np.stack([np.array(Image.fromarray(PHOTOS[n]).resize((64, 64))) for n in ("china", "flower")])
