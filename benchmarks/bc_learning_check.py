@@ -1,11 +1,14 @@
-"""Honest learning check of `tfd_bc`: does behaviour cloning beat predicting the mean action on held-out demos?
+"""Honest learning check of `tfd_bc`: does behaviour cloning beat predicting the mean action on held-out
+demos?
 
-    .venv/bin/python benchmarks/bc_learning_check.py [--demos 10] [--size 64] [--steps 1500] [--use_proprio true]
+    .venv/bin/python benchmarks/bc_learning_check.py [--demos 10] [--size 64] [--steps 1500] \\
+        [--use_proprio true]
 
-Records MetaWorld drawer-open-v3 expert demos (`lerobot-tfd-record`), trains `tfd_bc` (random-init
-r3m-resnet18, frozen; no pretrained weights can be downloaded here) with the real `lerobot-train` CLI on all
-but the last two episodes, then measures the action MSE on the two held-out episodes against the MSE of
-the constant mean action of the training episodes.
+Records MetaWorld drawer-open-v3 expert demos (`lerobot-tfd-record`), trains `tfd_bc` (over a frozen
+r3m-resnet18, randomly initialised on purpose with `--policy.encoder_weights=random`: the check is of the BC
+head, from the weakest features, and R3M's weights cannot be downloaded here) with the real `lerobot-train`
+CLI on all but the last two episodes, then measures the action MSE on the two held-out episodes against the
+MSE of the constant mean action of the training episodes.
 """
 
 from __future__ import annotations
@@ -59,6 +62,8 @@ def run_learning_check(
         "--policy.type=tfd_bc",
         "--policy.device=cpu",
         "--policy.push_to_hub=false",
+        "--policy.encoder=r3m-resnet18",
+        "--policy.encoder_weights=random",
         f"--policy.encoder_image_size={size}",
         f"--policy.use_proprio={str(use_proprio).lower()}",
         "--dataset.repo_id=local/drawer_check",
@@ -112,11 +117,12 @@ def main() -> None:
     for use_proprio in variants:
         r = run_learning_check(workdir, args.demos, args.size, args.steps, use_proprio, args.render)
         verdict = "beats" if r["policy_mse"] < r["mean_action_mse"] else "does NOT beat"
+        ratio = r["policy_mse"] / r["mean_action_mse"]
         print(
-            f"drawer-open-v3, {r['demos']} demos ({r['demos'] - 2} train / 2 held out, {r['frames']} held-out frames), "
-            f"{r['size']}px, {r['steps']} steps, proprio={use_proprio}: held-out action MSE {r['policy_mse']:.5f} vs "
-            f"mean action {r['mean_action_mse']:.5f} -> {verdict} (ratio {r['policy_mse'] / r['mean_action_mse']:.3f}; "
-            f"record {r['record_s']} s, train {r['train_s']} s)"
+            f"drawer-open-v3, {r['demos']} demos ({r['demos'] - 2} train / 2 held out, {r['frames']} "
+            f"held-out frames), {r['size']}px, {r['steps']} steps, proprio={use_proprio}: held-out action "
+            f"MSE {r['policy_mse']:.5f} vs mean action {r['mean_action_mse']:.5f} -> {verdict} (ratio "
+            f"{ratio:.3f}; record {r['record_s']} s, train {r['train_s']} s)"
         )
 
 

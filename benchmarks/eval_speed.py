@@ -1,13 +1,14 @@
-"""The evaluation loop, step by step: where a `lerobot-eval` step goes (physics / render / policy / other), and
-how `tfd_metaworld` compares with LeRobot's own `metaworld` env under the same policy.
+"""The evaluation loop, step by step: where a `lerobot-eval` step goes (physics / render / policy / other),
+and how `tfd_metaworld` compares with LeRobot's own `metaworld` env under the same policy.
 
     .venv/bin/python benchmarks/eval_speed.py [--task drawer-open-v3] [--quick]
 
 Every measurement runs in its own process (with two MuJoCo renderers alive in one process, LeRobot's env steps
 about twice as fast as it does alone, so a ratio measured in one process would be an artefact), through
 LeRobot's own eval loop (`eval_policy_all`, as `lerobot-eval` runs it) on full 500-step episodes. The policy
-is a `tfd_bc` over r3m-resnet18 for one 224x224 camera (untrained: speed does not depend on skill); LeRobot's
-env renders 480x480 with MuJoCo's full settings, which the policy resizes to 224.
+is a `tfd_bc` over r3m-resnet18 for one 224x224 camera (untrained, its encoder randomly initialised on
+purpose: speed depends on neither skill nor weights); LeRobot's env renders 480x480 with MuJoCo's full
+settings, which the policy resizes to 224.
 
 The breakdown is per env step of the vector env (one step of every env in it): physics = MetaWorld's
 `step`, render = the camera frames, policy = `select_action` (the batched encoder call), other = the rest of
@@ -44,6 +45,8 @@ def make_policy(channels_last: bool, autocast: str | None):  # noqa: ANN201
     cfg = TFDBCConfig(
         device="cpu",
         push_to_hub=False,
+        encoder="r3m-resnet18",  # named: tfd_bc's default is the EfficientNet-Lite0
+        encoder_weights="random",
         eval_channels_last=channels_last,
         eval_autocast=autocast,
         input_features={
@@ -58,7 +61,8 @@ def make_policy(channels_last: bool, autocast: str | None):  # noqa: ANN201
 
 
 class Timers:
-    """Seconds spent inside wrapped methods, by category (outermost call only, so nesting is not counted twice)."""
+    """Seconds spent inside wrapped methods, by category (the outermost call only: nesting is not counted
+    twice)."""
 
     def __init__(self) -> None:
         self.seconds: dict[str, float] = defaultdict(float)
@@ -121,10 +125,17 @@ def worker(args: argparse.Namespace) -> dict:
     return {"seconds": total, "episodes": args.episodes, "step_ms": step_ms, "parts_ms": parts}
 
 
-def measure(task: str, env: str, batch: int, episodes: int, channels_last: bool = True,
-            autocast: str | None = None, async_envs: bool = False) -> dict:  # fmt: skip
-    cmd = [sys.executable, __file__, "--_worker", "--task", task, "--env", env, "--batch", str(batch),
-           "--episodes", str(episodes), "--channels_last", str(int(channels_last))]  # fmt: skip
+def measure(
+    task: str,
+    env: str,
+    batch: int,
+    episodes: int,
+    channels_last: bool = True,
+    autocast: str | None = None,
+    async_envs: bool = False,
+) -> dict:
+    cmd = [sys.executable, __file__, "--_worker", "--task", task, "--env", env, "--batch", str(batch)]
+    cmd += ["--episodes", str(episodes), "--channels_last", str(int(channels_last))]
     if autocast:
         cmd += ["--autocast", autocast]
     if async_envs:
@@ -141,7 +152,8 @@ def breakdown(name: str, r: dict) -> str:
     other = p.get("other")
     share = f" ({100 * other / r['step_ms']:.0f} % other)" if other is not None else ""
     cells = " | ".join(f"{k} {p[k]:.1f}" for k in ("physics", "render", "policy", "other") if k in p)
-    return f"  {name:<34} {r['seconds'] / r['episodes']:6.1f} s/episode  {r['step_ms']:6.1f} ms/step: {cells}{share}"
+    per_episode = r["seconds"] / r["episodes"]
+    return f"  {name:<34} {per_episode:6.1f} s/episode  {r['step_ms']:6.1f} ms/step: {cells}{share}"
 
 
 def main() -> None:
@@ -162,8 +174,10 @@ def main() -> None:
         print(json.dumps(worker(args)))
         return
 
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; {args.task}; tfd_bc r3m-resnet18 at "
-          f"{SIZE} px; each row its own process, 500-step episodes")  # fmt: skip
+    print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads; {args.task}; tfd_bc r3m-resnet18 at "
+        f"{SIZE} px; each row its own process, 500-step episodes"
+    )
     rows = {
         "LeRobot metaworld (480 px, full)": measure(args.task, "lerobot", 1, 1),
         "tfd_metaworld before": measure(args.task, "ours", 1, 1, channels_last=False),
@@ -179,20 +193,26 @@ def main() -> None:
         ours = rows[f"tfd_metaworld {name}"]
         other = 100 * ours["parts_ms"]["other"] / ours["step_ms"]
         ratio = base / ours["seconds"]
-        print(f"  {name}: {ratio:.1f}x faster than LeRobot's env with the same policy (target >= 6x: "
-              f"{'met' if ratio >= 6 else 'MISSED'}); other {other:.0f} % of a step (target <= 25 %: "
-              f"{'met' if other <= 25 else 'MISSED'})")  # fmt: skip
-        # what the env side can reach at all: the policy's own step time bounds the ratio, whatever the env costs
+        print(
+            f"  {name}: {ratio:.1f}x faster than LeRobot's env with the same policy (target >= 6x: "
+            f"{'met' if ratio >= 6 else 'MISSED'}); other {other:.0f} % of a step (target <= 25 %: "
+            f"{'met' if other <= 25 else 'MISSED'})"
+        )
+        # what the env side can reach at all: the policy's own step time bounds the ratio, whatever the env
+        # costs
         lr_row = rows["LeRobot metaworld (480 px, full)" if name == "after" else "LeRobot metaworld + bf16"]
         no_policy = (lr_row["step_ms"] - lr_row["parts_ms"]["policy"]) / (
             ours["step_ms"] - ours["parts_ms"]["policy"]
         )
-        print(f"    the policy's share: {ours['parts_ms']['policy']:.1f} ms a step, so no env can be more than "
-              f"{lr_row['step_ms'] / ours['parts_ms']['policy']:.1f}x faster than LeRobot's with it; everything but "
-              f"the policy (physics + render + other): {no_policy:.1f}x faster than LeRobot's")  # fmt: skip
+        bound = lr_row["step_ms"] / ours["parts_ms"]["policy"]
+        print(
+            f"    the policy's share: {ours['parts_ms']['policy']:.1f} ms a step, so no env can be more than "
+            f"{bound:.1f}x faster than LeRobot's with it; everything but the policy (physics + render + "
+            f"other): {no_policy:.1f}x faster than LeRobot's"
+        )
     before = rows["tfd_metaworld before"]["seconds"]
-    print(f"  before -> after: {before / rows['tfd_metaworld after']['seconds']:.2f}x; LeRobot's env / before: "
-          f"{lr / before:.1f}x")  # fmt: skip
+    after = rows["tfd_metaworld after"]["seconds"]
+    print(f"  before -> after: {before / after:.2f}x; LeRobot's env / before: {lr / before:.1f}x")
     if args.quick:
         return
     one = 60 / rows["tfd_metaworld after"]["seconds"]
@@ -201,8 +221,8 @@ def main() -> None:
     for async_envs in (False, True):
         r = measure(args.task, "ours", 10, 10, async_envs=async_envs)
         per_min = 60 * r["episodes"] / r["seconds"]
-        print(f"  --eval.batch_size=10 ({'async' if async_envs else 'sync'} envs):  {per_min:.2f}  "
-              f"({per_min / one:.2f}x batch 1)")  # fmt: skip
+        kind = "async" if async_envs else "sync"
+        print(f"  --eval.batch_size=10 ({kind} envs):  {per_min:.2f}  ({per_min / one:.2f}x batch 1)")
         if not async_envs:
             print(breakdown("batch 10, sync", r))
 

@@ -2,14 +2,16 @@
 
     .venv/bin/python benchmarks/policy_speed.py [--repeats 40] [--steps 30]
 
-1. `select_action` latency at batch 1 (r3m-resnet18, one 224x224 camera + 4-d state), against
+1. `select_action` latency at batch 1 (r3m-resnet18, randomly initialised -- speed does not depend on the
+   weights --, one 224x224 camera + 4-d state), against
    * the bare encoder: torchvision ResNet-18 forward on the same (normalised) image -- target ratio <= 1.10;
    * LeRobot's ACT `select_action` on the same input -- target ratio <= 1.0. ACT is configured with
      `n_action_steps=1` so that every call runs its network (with its default 100-step chunk it would run
      the network once per 100 calls; that amortised figure is printed as context).
-2. BC training steps/s at batch 32 with the embedding cache vs. without (target >= 20x): LeRobot's own
-   `update_policy` (forward, backward, clip, Adam step) on batches of a recorded 224x224 MetaWorld dataset,
-   pre-loaded so the ratio is of the training step; the cache is warmed by one pass over the dataset first.
+2. BC training steps/s at batch 32 with the embedding cache vs. without (target >= 20x), same encoder:
+   LeRobot's own `update_policy` (forward, backward, clip, Adam step) on batches of a recorded 224x224
+   MetaWorld dataset, pre-loaded so the ratio is of the training step; the cache is warmed by one pass over
+   the dataset first.
    The DataLoader's time per batch (image decoding in LeRobotDataset) is printed as context: it is paid
    with or without the cache.
 3. End to end (`--end_to_end`): `lerobot-train --policy.type=tfd_bc` steps/s at batch 32, 224 px, on a
@@ -34,6 +36,8 @@ import torchvision
 from torch import nn
 
 SIZE = 224
+# The encoder of parts 1 and 2, named explicitly (tfd_bc's default is the pretrained EfficientNet-Lite0).
+ENCODER = {"encoder": "r3m-resnet18", "encoder_weights": "random"}
 
 
 def _median_ms(fn, repeats: int) -> float:
@@ -57,7 +61,8 @@ def select_action_latency(repeats: int) -> dict:
         "observation.state": PolicyFeature(FeatureType.STATE, (4,)),
     }
     outputs = {"action": PolicyFeature(FeatureType.ACTION, (4,))}
-    tfd = TFDBCPolicy(TFDBCConfig(device="cpu", input_features=inputs, output_features=outputs)).eval()
+    tfd = TFDBCPolicy(TFDBCConfig(device="cpu", input_features=inputs, output_features=outputs, **ENCODER))
+    tfd.eval()
     act_cfg = dict(
         device="cpu", input_features=inputs, output_features=outputs, pretrained_backbone_weights=None
     )
@@ -137,7 +142,7 @@ def training_speed(steps: int, root: Path | None) -> dict:
     result = {"data_ms": data_ms, "frames": dataset.num_frames}
     for use_cache in (False, True):
         torch.manual_seed(0)
-        cfg = TFDBCConfig(device="cpu", embedding_cache=use_cache, push_to_hub=False)
+        cfg = TFDBCConfig(device="cpu", embedding_cache=use_cache, push_to_hub=False, **ENCODER)
         policy = make_policy(cfg, ds_meta=dataset.meta)
         assert policy.config.input_features["observation.image"].type is FeatureType.VISUAL
         pre, _ = make_tfd_bc_pre_post_processors(policy.config, dataset.meta.stats)
@@ -202,7 +207,7 @@ def end_to_end(episodes: int, short: int, long_images: int, long_embedded: int) 
     images = record_metaworld(
         RecordConfig(
             repo_id="local/e2e", root=str(work / "demos"), n_episodes=episodes, image_size=SIZE, render="fast"
-        )  # fmt: skip
+        )
     )
     t = time.perf_counter()
     embedded = embed_dataset(
@@ -213,17 +218,25 @@ def end_to_end(episodes: int, short: int, long_images: int, long_embedded: int) 
             out_root=str(work / "emb"),
             out_repo_id="local/e2e_emb",
             num_workers=0,
-        )  # fmt: skip
+        )
     )
     embed_s = time.perf_counter() - t
     record = json.loads((embedded / "meta" / "tfd_embeddings.json").read_text())
-    result = {"frames": record["source"]["frames"], "embed_frames_per_s": record["frames_per_s"],
-              "embed_s": embed_s}  # fmt: skip
+    result = {
+        "frames": record["source"]["frames"],
+        "embed_frames_per_s": record["frames_per_s"],
+        "embed_s": embed_s,
+    }
+    datasets = (
+        ("images", "local/e2e", images, long_images),
+        ("embedded", "local/e2e_emb", embedded, long_embedded),
+    )
     for workers in (4, 0):
-        for name, repo_id, root, long in (("images", "local/e2e", images, long_images),
-                                          ("embedded", "local/e2e_emb", embedded, long_embedded)):  # fmt: skip
-            runs = {n: _lerobot_train_seconds(repo_id, root, work / f"{name}{workers}_{n}", n, workers)
-                    for n in (short, long)}  # fmt: skip
+        for name, repo_id, root, long in datasets:
+            runs = {
+                n: _lerobot_train_seconds(repo_id, root, work / f"{name}{workers}_{n}", n, workers)
+                for n in (short, long)
+            }
             result[(name, workers)] = (long - short) / (runs[long] - runs[short])
     return result
 
@@ -254,8 +267,8 @@ def main() -> None:
     r_enc, r_act = lat["tfd"] / lat["bare"], lat["tfd"] / lat["act"]
     print("select_action, batch 1, one 224x224 camera + 4-d state (median ms):")
     print(
-        f"  tfd_bc {lat['tfd']:.2f} | bare ResNet-18 {lat['bare']:.2f} | ACT (n_action_steps=1) {lat['act']:.2f}"
-        f" | ACT amortised over its 100-action chunk {lat['act_amortised']:.2f}"
+        f"  tfd_bc {lat['tfd']:.2f} | bare ResNet-18 {lat['bare']:.2f} | ACT (n_action_steps=1) "
+        f"{lat['act']:.2f} | ACT amortised over its 100-action chunk {lat['act_amortised']:.2f}"
     )
     print(f"  tfd_bc / bare encoder = {r_enc:.3f} (target <= 1.10: {'met' if r_enc <= 1.10 else 'MISSED'})")
     print(f"  tfd_bc / ACT          = {r_act:.3f} (target <= 1.0: {'met' if r_act <= 1.0 else 'MISSED'})")
@@ -278,17 +291,19 @@ def main() -> None:
 def print_end_to_end(args: argparse.Namespace) -> None:
     e2e = end_to_end(args.episodes, args.steps_short, args.steps_long_images, args.steps_long_embedded)
     print(
-        f"lerobot-train end to end, batch 32, {SIZE} px, {e2e['frames']} frames, frozen imagenet-efficientnet-lite0 "
-        "(steps/s, the difference of two runs past the first epoch):"
+        f"lerobot-train end to end, batch 32, {SIZE} px, {e2e['frames']} frames, frozen "
+        "imagenet-efficientnet-lite0 (steps/s, the difference of two runs past the first epoch):"
     )
-    print(f"  embedding pass (lerobot-tfd-embed): {e2e['embed_frames_per_s']:.1f} frames/s ({e2e['embed_s']:.0f} s "
-          "with the dataset write)")  # fmt: skip
+    print(
+        f"  embedding pass (lerobot-tfd-embed): {e2e['embed_frames_per_s']:.1f} frames/s "
+        f"({e2e['embed_s']:.0f} s with the dataset write)"
+    )
     for workers in (4, 0):
         img, emb = e2e[("images", workers)], e2e[("embedded", workers)]
         ratio = emb / img
         print(
-            f"  --num_workers={workers}: images + cache {img:.2f} steps/s | embedded copy {emb:.1f} steps/s | "
-            f"speed-up {ratio:.1f}x (target >= 10x: {'met' if ratio >= 10 else 'MISSED'})"
+            f"  --num_workers={workers}: images + cache {img:.2f} steps/s | embedded copy {emb:.1f} steps/s "
+            f"| speed-up {ratio:.1f}x (target >= 10x: {'met' if ratio >= 10 else 'MISSED'})"
         )
 
 

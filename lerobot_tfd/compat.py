@@ -10,14 +10,20 @@ What differs between the two, and is bridged here (shared/reference/lerobot_inte
 * LeRobot's own MetaWorld code moved from `lerobot.envs.metaworld` to `lerobot.sim.integrations.metaworld`,
   and its env config class from `MetaworldEnv` to `MetaworldEnvConfig`;
 * `lerobot-train` logs to Trackio (on by default, pushing to the Hub) instead of Weights & Biases: a run
-  that must stay offline passes `--trackio.enable=false` on 0.7 (`--wandb.enable=false` on 0.6).
+  that must stay offline passes `--trackio.enable=false` on 0.7 (`--wandb.enable=false` on 0.6);
+* a policy's model card is made by `PreTrainedPolicy.generate_model_card` on 0.6 and rendered from the config
+  by `lerobot.common.train_utils.generate_model_card` on 0.7 (`lerobot_model_card`);
+* policy configs gained a `dtype` field (the parameters' storage dtype) on 0.7 (`config_dtype`).
 """
 
 from __future__ import annotations
 
 import importlib
 import importlib.metadata
+import json
+from importlib.resources import files
 from types import ModuleType
+from typing import Any
 
 from packaging.specifiers import SpecifierSet
 from packaging.version import Version
@@ -32,8 +38,8 @@ def check_lerobot_version(installed: str) -> Version:
     version = Version(installed)
     if version not in SUPPORTED:
         raise ImportError(
-            f"lerobot_tfd needs LeRobot {SUPPORTED_RANGE} (tested with {' and '.join(TESTED)}), but LeRobot {installed} "
-            f"is installed: pip install 'lerobot[dataset,training,metaworld]=={TESTED[-1]}'"
+            f"lerobot_tfd needs LeRobot {SUPPORTED_RANGE} (tested with {' and '.join(TESTED)}), but LeRobot "
+            f"{installed} is installed: pip install 'lerobot[dataset,training,metaworld]=={TESTED[-1]}'"
         )
     return version
 
@@ -61,16 +67,13 @@ def metaworld_module() -> ModuleType:
 def metaworld_task_names() -> list[str]:
     """The MetaWorld v3 task names LeRobot knows (MT50), read from its `metaworld_config.json` -- without
     importing MetaWorld."""
-    import json
-    from importlib.resources import files
-
     package = "lerobot.sim.integrations" if LEROBOT_07 else "lerobot.envs"
     return sorted(json.loads((files(package) / "metaworld_config.json").read_text())["TASK_DESCRIPTIONS"])
 
 
 def metaworld_env_config_class() -> type:
     """LeRobot's own `metaworld` env config class (`MetaworldEnvConfig` on 0.7, `MetaworldEnv` on 0.6)."""
-    from lerobot.envs import configs
+    from lerobot.envs import configs  # deferred: LeRobot's env stack (keeps `compat` light)
 
     return configs.MetaworldEnvConfig if LEROBOT_07 else configs.MetaworldEnv
 
@@ -78,3 +81,27 @@ def metaworld_env_config_class() -> type:
 def offline_train_flags() -> list[str]:
     """`lerobot-train` flags that keep a run off the network's experiment trackers on this LeRobot."""
     return ["--trackio.enable=false"] if LEROBOT_07 else ["--wandb.enable=false"]
+
+
+def config_dtype(config: Any) -> Any:
+    """The parameters' storage dtype a policy config asks for: LeRobot 0.7's `dtype` field (e.g.
+    `torch.bfloat16`; None: PyTorch's default); always None on LeRobot 0.6, which has no such field."""
+    return config.dtype if LEROBOT_07 else None
+
+
+def lerobot_model_card(policy: Any, *args: Any, **kwargs: Any) -> Any:
+    """LeRobot's model card of `policy` (a `huggingface_hub.ModelCard`), for the arguments LeRobot 0.6 passes
+    to `PreTrainedPolicy.generate_model_card` (`dataset_repo_id, model_type, license, tags, cfg,
+    dataset_meta`): on 0.6 that method's card; on 0.7, which renders the pushed card from the config alone
+    with its own template, `lerobot.common.train_utils.generate_model_card` of the policy's config."""
+    # deferred: LeRobot's policy and training stack, only needed when a card is made (and the 0.7 module
+    # does not exist on 0.6)
+    if LEROBOT_07:
+        from lerobot.common.train_utils import generate_model_card
+
+        cfg = args[4] if len(args) > 4 else kwargs.get("cfg")
+        dataset_meta = args[5] if len(args) > 5 else kwargs.get("dataset_meta")
+        return generate_model_card(policy.config, cfg=cfg, dataset_meta=dataset_meta)
+    from lerobot.policies.pretrained import PreTrainedPolicy
+
+    return PreTrainedPolicy.generate_model_card(policy, *args, **kwargs)

@@ -15,7 +15,9 @@ from lerobot_tfd.policies.tfd_bc import TFDBCConfig, TFDBCPolicy, make_tfd_bc_pr
 def untrained_policy(
     size: int, proprio: int, action: int, camera_key: str = "observation.image", **config: Any
 ) -> tuple[TFDBCPolicy, Any, Any]:
-    """(policy, preprocessor, postprocessor); `config` overrides TFDBCConfig fields."""
+    """(policy, preprocessor, postprocessor); `config` overrides TFDBCConfig fields. The encoder is a small,
+    randomly initialised (on purpose) ResNet-18 unless `config` names another."""
+    config = {"encoder": "r3m-resnet18", "encoder_weights": "random"} | config
     cfg = TFDBCConfig(
         device="cpu",
         push_to_hub=False,

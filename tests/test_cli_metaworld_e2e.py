@@ -1,7 +1,9 @@
 """The CLI sequence users run, as real subprocesses: record demos, `lerobot-train --policy.type=tfd_bc`,
 reload the checkpoint, `lerobot-eval --env.type=metaworld` for one episode. LeRobot's MetaWorld env runs 500
 steps at 480x480 (about 1.5-2.5 minutes here); on LeRobot 0.7 the episode is capped with the eval loop's own
-`--eval.max_episode_steps` (meant for such checks), on 0.6 it runs whole."""
+`--eval.max_episode_steps` (meant for such checks), on 0.6 it runs whole. The policy's encoder is a small
+ResNet-18, randomly initialised on purpose (`--policy.encoder_weights=random`); reloading it needs no
+weights."""
 
 from __future__ import annotations
 
@@ -52,6 +54,7 @@ def test_record_train_reload_eval(tmp_path):
             "--policy.device=cpu",
             "--policy.push_to_hub=false",
             "--policy.encoder=r3m-resnet18",
+            "--policy.encoder_weights=random",
             "--policy.encoder_image_size=64",
             "--dataset.repo_id=local/drawer_e2e",
             f"--dataset.root={root}",
@@ -74,6 +77,10 @@ def test_record_train_reload_eval(tmp_path):
         "policy_postprocessor.json",
         "train_config.json",
     } <= set(files)
+    config = json.loads((ckpt / "config.json").read_text())
+    assert (
+        config["resolved_encoder"]["weights"] == "random" and "tfd-encoder-random-weights" in config["tags"]
+    )
 
     from lerobot_tfd.policies.tfd_bc.offline_eval import load_policy_and_processors
 

@@ -48,8 +48,8 @@ def test_lerobot_tfd_train_fine_tunes_the_pretrained_base(tmp_path, pretrained):
     assert any(
         k.startswith("model.spatial.encoder") for k in start
     )  # a conv map: the adapter's encoder layers
-    # fine-tuned from the ImageNet weights, not from scratch: 2 AdamW steps at lr 1e-3 move each weight by about
-    # 2e-3 at most (BatchNorm statistics aside)
+    # fine-tuned from the ImageNet weights, not from scratch: 2 AdamW steps at lr 1e-3 move each weight by
+    # about 2e-3 at most (BatchNorm statistics aside)
     weights = [k for k in pretrained if k.endswith(".weight")]
     drift = max(float((tuned.state_dict()[k] - pretrained[k]).abs().max()) for k in weights)
     assert 0 < drift <= 2.5e-3, drift
@@ -73,14 +73,18 @@ def test_tfd_bc_over_the_pretrained_base_and_random_for_ablations(pretrained):
             )
         )
 
+    assert TFDBCConfig().encoder == NAME  # the default: pretrained, installed with the package
     base = policy(None)
     assert all(torch.equal(v, pretrained[k]) for k, v in base.encoder.state_dict().items())
     assert "tfd-encoder-imagenet-efficientnet-lite0" in base.config.tags
+    assert "weights" not in base.config.resolved_encoder
     random = policy("random")
     assert not torch.equal(
         random.encoder.backbone.effnet.conv_stem.weight, base.encoder.backbone.effnet.conv_stem.weight
     )
     assert random.config.resolved_encoder["source_checkpoint"] is None
+    assert random.config.resolved_encoder["weights"] == "random"
+    assert "tfd-encoder-random-weights" in random.config.tags
     actions = base.select_action({"observation.image": torch.rand(2, 3, 64, 64)})
     assert actions.shape == (2, 4) and torch.isfinite(actions).all()
 
@@ -126,7 +130,7 @@ def test_lerobot_train_with_the_imagenet_encoder(tmp_path):
             "--save_freq=2",
             f"--output_dir={tmp_path / 'train'}",
             *offline_train_flags(),
-        ],  # fmt: skip
+        ],
         capture_output=True,
         text=True,
         env=env,

@@ -15,15 +15,17 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 from torch import nn
 
-from lerobot_tfd.encoders import TFDEncoder
+from lerobot_tfd.encoders import MissingWeightsError, TFDEncoder
+from lerobot_tfd.policies.embedding_cache import EmbeddingCache
 from lerobot_tfd.policies.tfd_bc import TFDBCConfig, TFDBCPolicy, make_tfd_bc_pre_post_processors
-from lerobot_tfd.policies.tfd_bc.modeling_tfd_bc import BCHead, EmbeddingCache
+from lerobot_tfd.policies.tfd_bc.modeling_tfd_bc import BCHead
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 SIZE = 64
 
 
 def make_config(**overrides) -> TFDBCConfig:
+    """A small fast policy: a randomly initialised ResNet-18 (on purpose) at 64 px, one camera, 4-d state."""
     inputs = {
         "observation.image": PolicyFeature(FeatureType.VISUAL, (3, SIZE, SIZE)),
         "observation.state": PolicyFeature(FeatureType.STATE, (4,)),
@@ -34,6 +36,7 @@ def make_config(**overrides) -> TFDBCConfig:
     kwargs = dict(
         device="cpu",
         encoder="r3m-resnet18",
+        encoder_weights="random",
         encoder_image_size=SIZE,
         input_features=inputs,
         output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))},
@@ -220,44 +223,44 @@ def test_eval_autocast_casts_the_weights_once_with_autocasts_numbers():
     obs = {k: v[:2] for k, v in make_batch().items() if k.startswith("observation")}
 
     def plain_autocast() -> torch.Tensor:  # autocast over the float32 encoder, casting weights every call
-        policy._encoder_layout(torch.channels_last)
+        policy.eval_encoder.set_layout(torch.channels_last)
         with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
             return policy.predict_action_chunk(obs)[:, 0].float()
 
     expected = plain_autocast()
-    policy._encoder_layout(torch.contiguous_format)
+    policy.eval_encoder.set_layout(torch.contiguous_format)
     with torch.inference_mode():  # as LeRobot's rollout selects actions (and the layout changes in it)
         action = policy.select_action(obs)
     assert torch.equal(action, expected)
-    assert action.dtype == torch.float32 and not policy._autocasting
+    assert action.dtype == torch.float32 and not policy.eval_encoder.active
     assert not any(p.is_inference() for p in policy.encoder.parameters())  # still trainable, versioned
-    lowp = policy.__dict__["_lowp_encoder"]["module"]
+    lowp = policy.eval_encoder.lowp
     convs = [m for m in lowp.modules() if isinstance(m, nn.Conv2d)]
     assert convs and all(m.weight.dtype == torch.bfloat16 for m in convs)
     assert all(p.dtype == torch.float32 for p in policy.encoder.parameters())  # the policy's own: untouched
     assert set(policy.state_dict()) == keys  # the copy is no submodule: never saved
     with torch.inference_mode():
         assert torch.equal(policy.select_action(obs), expected)
-    assert policy.__dict__["_lowp_encoder"]["module"] is lowp  # made once per episode
+    assert policy.eval_encoder.lowp is lowp  # made once per episode
     with torch.no_grad():  # the weights change in place (as load_state_dict changes them), mid-episode:
         next(policy.encoder.parameters()).mul_(0.5)  # a new copy, new actions
     expected = plain_autocast()
     with torch.inference_mode():
         action = policy.select_action(obs)
-    assert policy.__dict__["_lowp_encoder"]["module"] is not lowp and torch.equal(action, expected)
-    lowp = policy.__dict__["_lowp_encoder"]["module"]
+    assert policy.eval_encoder.lowp is not lowp and torch.equal(action, expected)
+    lowp = policy.eval_encoder.lowp
     with torch.no_grad():  # a write through `.data` moves no version counter: seen at the next episode
         next(policy.encoder.parameters()).data.mul_(2.0)
     expected = plain_autocast()
     policy.reset()
-    assert policy.__dict__["_lowp_encoder"] is None
+    assert policy.eval_encoder.lowp is None
     with torch.inference_mode():
         assert torch.equal(policy.select_action(obs), expected)
-    assert policy.__dict__["_lowp_encoder"]["module"] is not lowp
+    assert policy.eval_encoder.lowp is not lowp
     full = TFDBCPolicy(make_config()).eval()  # no eval_autocast: no copy
     full.load_state_dict(policy.state_dict())
     full.select_action(obs)
-    assert full.__dict__["_lowp_encoder"] is None
+    assert full.eval_encoder.lowp is None
 
 
 def test_other_camera_size_is_resized_with_one_warning(caplog):
@@ -279,7 +282,7 @@ def test_other_camera_size_is_resized_with_one_warning(caplog):
             {"observation.image": torch.rand(1, 3, 48, 96), "observation.state": torch.zeros(1, 4)}
         )
     assert "aspect ratio" not in caplog.text  # already warned for this camera
-    wide = TFDBCPolicy(make_config())._fit_image("observation.image", torch.rand(1, 3, 48, 96))
+    wide = TFDBCPolicy(make_config()).fit_image("observation.image", torch.rand(1, 3, 48, 96))
     assert wide.shape == (1, 3, SIZE, SIZE)
 
 
@@ -323,7 +326,10 @@ def test_two_cameras_are_concatenated_in_order():
             r"camera `observation.images.depth` has shape \(1, 64, 64\).*3 channels",
         ),
         ({"drop_inputs": ["observation.image"]}, r"needs at least one camera"),
-        ({"encoder": "resnet-18"}, r"`encoder` 'resnet-18' is neither a backbone name .* nor a Hub repo id"),
+        (
+            {"encoder": "resnet-18", "encoder_weights": None},
+            r"`encoder` 'resnet-18' is neither a backbone name .* nor a Hub repo id",
+        ),
         ({"encoder": "r3m-resnet18", "encoder_weights": "/nope/model.pt"}, r"/nope/model.pt"),
     ],
     ids=["missing-camera", "one-channel", "no-camera", "bad-encoder", "missing-weights"],
@@ -400,7 +406,8 @@ def test_processors_keep_lerobots_step_names_and_round_trip(tmp_path):
 @pytest.mark.lerobot_compat
 def test_save_and_load_never_reread_the_encoder_source(tmp_path):
     """A saved policy rebuilds its encoder from config.json + model.safetensors alone: delete the original
-    checkpoint, point `encoder` at a Hub id that is nowhere, and loading (offline) still gives the same weights."""
+    checkpoint, point `encoder` at a Hub id that is nowhere, and loading (offline) still gives the same
+    weights."""
     import torchvision
 
     net = torchvision.models.resnet18(weights=None)
@@ -439,7 +446,8 @@ def test_save_and_load_never_reread_the_encoder_source(tmp_path):
 def test_saved_policy_integrity(tmp_path):
     """The weights' content hash is in config.json and checked at load: an overwritten or truncated
     model.safetensors is refused naming it; a config that lost what rebuilds the encoder exactly is refused
-    saying which field and how to repair it (never rebuilt at another size); a config that is not JSON is named."""
+    saying which field and how to repair it (never rebuilt at another size); a config that is not JSON is
+    named."""
     from lerobot_tfd.integrity import IntegrityError, sha256_file
 
     policy = TFDBCPolicy(make_config())
@@ -463,9 +471,11 @@ def test_saved_policy_integrity(tmp_path):
         TFDBCPolicy.from_pretrained(tmp_path / "policy")
     weights.write_bytes(good)
 
-    for field, edit in (("`resolved_encoder`", {"resolved_encoder": None}),
-                        ("`resolved_encoder.image_size`",
-                         {"resolved_encoder": {**config["resolved_encoder"], "image_size": None}})):  # fmt: skip
+    no_size = {"resolved_encoder": {**config["resolved_encoder"], "image_size": None}}
+    for field, edit in (
+        ("`resolved_encoder`", {"resolved_encoder": None}),
+        ("`resolved_encoder.image_size`", no_size),
+    ):
         config_path.write_text(json.dumps(config | edit | {"encoder_image_size": None}))
         with pytest.raises(
             ValueError, match=rf"has no {field}: its encoder cannot be rebuilt exactly.*Repair it"
@@ -478,12 +488,13 @@ def test_saved_policy_integrity(tmp_path):
 
 def test_encoder_from_a_saved_directory(tmp_path):
     TFDEncoder.from_backbone("r3m-resnet18", image_size=SIZE).save_pretrained(tmp_path / "run" / "encoder")
-    policy = TFDBCPolicy(make_config(encoder=str(tmp_path / "run"), encoder_image_size=None))
+    saved = {"encoder_weights": None}  # a saved encoder carries its weights
+    policy = TFDBCPolicy(make_config(encoder=str(tmp_path / "run"), encoder_image_size=None, **saved))
     assert policy.encoder.image_size == SIZE and policy.config.encoder_image_size == SIZE
     with pytest.raises(ValueError, match=r"was saved at image_size=64; it cannot run at 128"):
-        TFDBCPolicy(make_config(encoder=str(tmp_path / "run"), encoder_image_size=128))
+        TFDBCPolicy(make_config(encoder=str(tmp_path / "run"), encoder_image_size=128, **saved))
     with pytest.raises(ValueError, match=r"holds no saved TFDEncoder"):
-        TFDBCPolicy(make_config(encoder=str(tmp_path)))
+        TFDBCPolicy(make_config(encoder=str(tmp_path), **saved))
 
 
 def test_model_card_names_the_encoder(monkeypatch):
@@ -500,6 +511,41 @@ def test_model_card_names_the_encoder(monkeypatch):
         and "frozen during behaviour cloning: yes" in text
     )
     assert "library_name: lerobot" in text and len(validated) == 1
+
+
+def test_a_backbone_without_weights_is_refused_naming_the_option():
+    with pytest.raises(
+        MissingWeightsError, match=r"'r3m-resnet18' has no pretrained weights installed"
+    ) as err:
+        TFDBCPolicy(make_config(encoder_weights=None))
+    assert "--policy.encoder_weights=<its original checkpoint>" in str(err.value)
+    assert "--policy.encoder_weights=random" in str(err.value)
+
+
+def test_random_weights_on_purpose_are_recorded_and_a_saved_policy_reloads_without_them(
+    tmp_path, monkeypatch
+):
+    from huggingface_hub import ModelCard
+
+    monkeypatch.setattr(ModelCard, "validate", lambda self, *a, **k: None)  # the Hub's endpoint
+    policy = TFDBCPolicy(make_config())
+    assert policy.config.resolved_encoder["weights"] == "random"
+    assert "tfd-encoder-random-weights" in policy.config.tags  # what LeRobot 0.7's pushed card shows
+    card = str(policy.generate_model_card("local/demo", "tfd_bc", None, None))
+    assert "- weights: randomly initialised, on purpose: --policy.encoder_weights=random" in card
+    policy.save_pretrained(tmp_path / "policy")
+    loaded = TFDBCPolicy.from_pretrained(tmp_path / "policy")
+    assert loaded.config.resolved_encoder == policy.config.resolved_encoder
+    # a policy saved before `encoder_weights` was required (no weights named, no record of random ones)
+    config_path = tmp_path / "policy" / "config.json"
+    config = json.loads(config_path.read_text())
+    config["encoder_weights"] = None
+    config["resolved_encoder"].pop("weights")
+    config_path.write_text(json.dumps(config))
+    old = TFDBCPolicy.from_pretrained(tmp_path / "policy")
+    ours, theirs = policy.state_dict(), old.state_dict()
+    assert all(torch.equal(ours[k], theirs[k]) for k in ours)
+    assert "source checkpoint: `none`" in str(old.generate_model_card("local/demo", "tfd_bc", None, None))
 
 
 @pytest.mark.lerobot_compat

@@ -68,6 +68,8 @@ def test_push_then_pull_offline(tmp_path, demos, monkeypatch):
             "lerobot-train",
             "--policy.type=tfd_bc",
             "--policy.device=cpu",
+            "--policy.encoder=r3m-resnet18",
+            "--policy.encoder_weights=random",  # small and fast, on purpose
             "--policy.encoder_image_size=48",
             "--policy.push_to_hub=true",
             "--policy.repo_id=tfd-test/drawer_bc",
@@ -101,11 +103,12 @@ def test_push_then_pull_offline(tmp_path, demos, monkeypatch):
         "policy_postprocessor_step_0_unnormalizer_processor.safetensors",
     } <= set(pushed)
     card = pushed["README.md"].decode()
-    assert (
-        "tfd-encoder-r3m-resnet18" in card and "local/drawer_hub" in card
-    )  # the encoder, in the card's tags
+    # the encoder, and that it is random on purpose, in the card's tags
+    assert "tfd-encoder-r3m-resnet18" in card and "tfd-encoder-random-weights" in card
+    assert "local/drawer_hub" in card
     if not LEROBOT_07:  # LeRobot 0.6 lets the policy write its card; 0.7 renders its own from the config
         assert "## Visual encoder" in card and "`r3m-resnet18`" in card
+        assert "randomly initialised, on purpose: --policy.encoder_weights=random" in card
     assert json.loads(pushed["config.json"])["type"] == "tfd_bc"
 
     folder = tmp_path / "pushed"
@@ -130,7 +133,8 @@ policy = make_policy(cfg, env_cfg=metaworld_env_config_class()(task="drawer-open
 pre, post = make_pre_post_processors(cfg, pretrained_path="tfd-test/drawer_bc",
                                      preprocessor_overrides={{"device_processor": {{"device": "cpu"}}}})
 obs = torch.load({str(tmp_path / "obs.pt")!r})
-torch.save({{"action": post(policy.select_action(pre(obs))), "state": policy.state_dict()}}, {str(tmp_path / "pulled.pt")!r})
+pulled = {{"action": post(policy.select_action(pre(obs))), "state": policy.state_dict()}}
+torch.save(pulled, {str(tmp_path / "pulled.pt")!r})
 """
     env = dict(
         os.environ, HF_HUB_OFFLINE="1", HF_HUB_CACHE=str(cache), PYTHONPATH=str(REPO_ROOT), MUJOCO_GL="osmesa"

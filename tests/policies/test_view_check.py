@@ -61,7 +61,14 @@ def test_policy_reads_its_view_from_the_recorded_dataset_and_keeps_it(top_demos,
 
     meta = LeRobotDatasetMetadata("local/top", root=top_demos)
     assert views.dataset_views(top_demos) == ("metaworld", {"observation.image": "top"})
-    policy = make_policy(TFDBCConfig(device="cpu", push_to_hub=False, encoder_image_size=SIZE), ds_meta=meta)
+    cfg = TFDBCConfig(
+        device="cpu",
+        push_to_hub=False,
+        encoder="r3m-resnet18",
+        encoder_weights="random",
+        encoder_image_size=SIZE,
+    )
+    policy = make_policy(cfg, ds_meta=meta)
     assert policy.config.train_suite == "metaworld"
     assert policy.config.train_views == {"observation.image": "top"}
     policy.save_pretrained(tmp_path / "p")

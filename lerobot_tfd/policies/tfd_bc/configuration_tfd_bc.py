@@ -31,10 +31,16 @@ class TFDBCConfig(PreTrainedConfig):
             preprocessing and normalisation and takes images as LeRobot gives them (float [0, 1]); a
             normalised image would be normalised twice. ACTION is MEAN_STD (R3M regresses raw actions; a
             departure that makes the x0.01 last layer start at the mean action for any action scale).
-        encoder: a backbone name (`r3m-resnet18`, `mvp-vits16`, ...), a directory with a saved TFDEncoder
-            (e.g. the output of `lerobot-tfd-train`), or a Hub repo id.
+        encoder: a backbone name (`imagenet-efficientnet-lite0`, `r3m-resnet18`, `mvp-vits16`, ...), a
+            directory with a saved TFDEncoder (e.g. the output of `lerobot-tfd-train`), or a Hub repo id. The
+            default is the ImageNet EfficientNet-Lite0, whose pretrained weights install with the package: a
+            frozen encoder must have learnt something (LeRobot's own policies moved to pretrained backbones by
+            default, huggingface/lerobot#3202).
         encoder_weights: an original R3M / MVP / EgoVLP checkpoint file to import when `encoder` is a
-            backbone name. Read once, when the policy is first built; saved policies carry the weights.
+            backbone name, or `random` for a randomly initialised encoder, on purpose (ablations; the model
+            card says so). A backbone with no weights installed (R3M, MVP, EgoVLP) needs one of the two: the
+            policy is refused otherwise. Read once, when the policy is first built; saved policies carry the
+            weights.
         encoder_image_size: square side the encoder runs at (default: the backbone's own, 224).
         freeze_encoder: keep the encoder fixed (the protocol); its BatchNorm stays in eval mode.
         encoder_lr: learning rate of the encoder when it is trained (default: `optimizer_lr`).
@@ -58,19 +64,21 @@ class TFDBCConfig(PreTrainedConfig):
             unchanged.
         eval_autocast: `bfloat16` (or `float16` on CUDA) runs the encoder under autocast when selecting
             actions -- about 2x faster on CPUs with AMX / AVX-512-BF16 and on GPUs, at bf16 precision
-            (features within ~1e-2 relative of float32's). Its convolution and linear weights are cast once an
-            episode, into an evaluation copy of the encoder (autocast's own numbers, without its per-call cast).
+            (features within ~1e-2 relative of float32's). Its convolution and linear weights are cast once
+            an episode, into an evaluation copy of the encoder (autocast's own numbers, without its per-call
+            cast).
             Null (default): full precision.
         resolved_encoder: filled in when the policy is first built -- the architecture `encoder` resolved
-            to, so a saved policy is rebuilt without the network or the original checkpoint.
+            to, so a saved policy is rebuilt without the network or the original checkpoint (and `"weights":
+            "random"` when `encoder_weights` made it random on purpose).
         train_suite, train_views, train_task: filled in from the training dataset's `meta/tfd_record.json`
             (written by `lerobot-tfd-record`): the suite, the camera of each image key and the task. None for
             other datasets.
         weights_sha256: filled in when the policy is saved -- the content hash of its `model.safetensors`,
             checked when it is loaded (a damaged or truncated file is refused, naming it).
         embedding_keys: filled in from a dataset written by `lerobot-tfd-embed` (`meta/tfd_embeddings.json`):
-            {camera key: embedding key}. Training batches then carry each camera's embedding, made by this very
-            encoder (checked), and no image; evaluation encodes the env's frames as always.
+            {camera key: embedding key}. Training batches then carry each camera's embedding, made by this
+            very encoder (checked), and no image; evaluation encodes the env's frames as always.
     """
 
     # Input / output structure.
@@ -87,7 +95,7 @@ class TFDBCConfig(PreTrainedConfig):
     )
 
     # Visual encoder.
-    encoder: str = "r3m-resnet18"
+    encoder: str = "imagenet-efficientnet-lite0"
     encoder_weights: str | None = None
     encoder_image_size: int | None = None
     freeze_encoder: bool = True
@@ -129,7 +137,8 @@ class TFDBCConfig(PreTrainedConfig):
             raise ValueError(f"`chunk_size` must be >= 1, got {self.chunk_size=}")
         if not 1 <= self.n_action_steps <= self.chunk_size:
             raise ValueError(
-                f"`n_action_steps` must be between 1 and `chunk_size`; got {self.n_action_steps=}, {self.chunk_size=}"
+                "`n_action_steps` must be between 1 and `chunk_size`; got "
+                f"{self.n_action_steps=}, {self.chunk_size=}"
             )
         if not self.hidden_dims or any(int(d) < 1 for d in self.hidden_dims):
             raise ValueError(
@@ -141,13 +150,11 @@ class TFDBCConfig(PreTrainedConfig):
             raise ValueError(f"`view_mismatch` must be one of {VIEW_MISMATCH}, got {self.view_mismatch=}")
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"`activation` must be one of {ACTIVATIONS}, got {self.activation=}")
-        if (
-            self.normalization_mapping.get("VISUAL", NormalizationMode.IDENTITY)
-            is not NormalizationMode.IDENTITY
-        ):
+        visual = self.normalization_mapping.get("VISUAL", NormalizationMode.IDENTITY)
+        if visual is not NormalizationMode.IDENTITY:
             raise ValueError(
-                "`normalization_mapping['VISUAL']` must be IDENTITY: the encoder normalises images itself, so a "
-                f"normalised image would be normalised twice (got {self.normalization_mapping['VISUAL']})"
+                "`normalization_mapping['VISUAL']` must be IDENTITY: the encoder normalises images itself, "
+                f"so a normalised image would be normalised twice (got {visual})"
             )
 
     def get_optimizer_preset(self) -> AdamConfig:
@@ -188,8 +195,9 @@ class TFDBCConfig(PreTrainedConfig):
                 )
         if self.use_proprio and OBS_STATE not in (self.input_features or {}):
             raise ValueError(
-                f"`use_proprio=true` but the data has no `{OBS_STATE}` (inputs: {sorted(self.input_features or {})}); "
-                "set `--policy.use_proprio=false` or use data with proprioception"
+                f"`use_proprio=true` but the data has no `{OBS_STATE}` (inputs: "
+                f"{sorted(self.input_features or {})}); set `--policy.use_proprio=false` or use data with "
+                "proprioception"
             )
         if self.proprio_enabled and self.input_features[OBS_STATE].type is not FeatureType.STATE:
             raise ValueError(

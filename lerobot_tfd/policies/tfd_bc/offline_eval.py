@@ -12,6 +12,11 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.policies.factory import make_pre_post_processors
+
+from lerobot_tfd.policies.tfd_bc.modeling_tfd_bc import TFDBCPolicy
 
 
 @dataclass
@@ -26,12 +31,8 @@ class OfflineActionError:
 
 
 def load_policy_and_processors(path: str | Path, device: str = "cpu") -> tuple:
-    """(policy, preprocessor, postprocessor) of a saved `tfd_bc` checkpoint, as `lerobot-eval` builds them."""
-    from lerobot.configs.policies import PreTrainedConfig
-    from lerobot.policies.factory import make_pre_post_processors
-
-    from lerobot_tfd.policies.tfd_bc import TFDBCPolicy
-
+    """(policy, preprocessor, postprocessor) of a saved `tfd_bc` checkpoint, as `lerobot-eval` builds
+    them."""
     cfg = PreTrainedConfig.from_pretrained(str(path))
     cfg.device = device
     cfg.pretrained_path = str(path)
@@ -53,8 +54,6 @@ def offline_action_error(
 ) -> OfflineActionError:
     """MSE of the policy's first predicted action vs. the demonstrations on `eval_episodes`, and of the
     train-episode mean action on the same frames (both in the dataset's action units)."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
     policy, pre, post = load_policy_and_processors(policy_path)
     policy.eval()
     held_out = LeRobotDataset(repo_id, root=dataset_root, episodes=eval_episodes)
