@@ -1,6 +1,7 @@
-"""`lerobot-tfd-embed` and `tfd_bc` on its datasets: the embeddings are the encoder's, training from them equals
-training from the images with the cache, the loader decodes nothing, other encoders are refused, an interrupted
-pass resumes, and a policy trained on embeddings acts like one trained on images."""
+"""`lerobot-tfd-embed` and `tfd_bc` on its datasets: the embeddings are the encoder's, training from them
+equals training from the images with the cache, the loader decodes nothing, other encoders are refused, an
+interrupted pass resumes, a policy trained on embeddings acts like one trained on images, and bad input (an
+output over its source, a missing root, a backbone without weights) is refused before anything is touched."""
 
 from __future__ import annotations
 
@@ -16,8 +17,10 @@ import torch
 
 from lerobot_tfd import TFDEncoder
 from lerobot_tfd.datasets import embed as embed_mod
-from lerobot_tfd.datasets.embed import EmbedConfig, EmbeddingsMismatchError, embed_dataset
+from lerobot_tfd.datasets.embed import EmbedConfig, embed_dataset
 from lerobot_tfd.datasets.metaworld_record import RecordConfig, record_metaworld
+from lerobot_tfd.encoders import MissingWeightsError
+from lerobot_tfd.policies.embeddings import EmbeddingsMismatchError, adopt_embeddings
 
 SIZE = 48
 BIN = Path(sys.executable).parent
@@ -52,7 +55,7 @@ def embedded(demos, encoder_dir, tmp_path_factory) -> Path:
             out_repo_id="local/drawer_emb",
             num_workers=0,
             batch_size=16,
-        )  # fmt: skip
+        )
     )
 
 
@@ -86,7 +89,8 @@ def test_the_embeddings_are_the_encoders_and_the_images_are_gone(demos, encoder_
 def _train(
     repo_id: str, root: Path, encoder: str, steps: int = 30, seed: int = 0
 ) -> tuple[list[float], object]:
-    """LeRobot's own training step on the dataset, as `lerobot-train` takes it (same seed: same init, same batches)."""
+    """LeRobot's own training step on the dataset, as `lerobot-train` takes it (same seed: same init, same
+    batches)."""
     from accelerate import Accelerator
     from lerobot.policies.factory import make_policy
     from lerobot.scripts.lerobot_train import update_policy
@@ -150,9 +154,9 @@ def test_embeddings_of_another_encoder_or_edited_are_refused(demos, encoder_dir,
     with pytest.raises(
         EmbeddingsMismatchError, match=rf"dataset {embedded}: its embeddings were made by encoder"
     ):
-        build(encoder="r3m-resnet18", encoder_image_size=SIZE)  # another (random) set of weights
+        build(encoder="r3m-resnet18", encoder_weights="random", encoder_image_size=SIZE)  # other weights
     with pytest.raises(EmbeddingsMismatchError, match=r"image_size: 48 vs 64"):
-        build(encoder="r3m-resnet18", encoder_image_size=64)
+        build(encoder="r3m-resnet18", encoder_weights="random", encoder_image_size=64)
     with pytest.raises(
         EmbeddingsMismatchError, match=r"--policy.freeze_encoder=false fine-tunes the encoder"
     ):
@@ -186,14 +190,13 @@ def test_embeddings_of_some_cameras_only_are_refused_naming_the_camera():
     from lerobot.configs import FeatureType, PolicyFeature
 
     from lerobot_tfd.policies.tfd_bc import TFDBCConfig
-    from lerobot_tfd.policies.tfd_bc.modeling_tfd_bc import adopt_embeddings
 
-    cameras = {"observation.images.main": PolicyFeature(FeatureType.VISUAL, (3, SIZE, SIZE)),
-               "observation.images.wrist": PolicyFeature(FeatureType.VISUAL, (3, SIZE, SIZE))}  # fmt: skip
-    cfg = TFDBCConfig(device="cpu", push_to_hub=False, input_features=dict(cameras),
-                      output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))})  # fmt: skip
-    record = {"cameras": {"observation.images.main": {"embedding_key": "observation.embeddings.main",
-                                                      "shape": [3, SIZE, SIZE]}}}  # fmt: skip
+    image = PolicyFeature(FeatureType.VISUAL, (3, SIZE, SIZE))
+    cameras = {"observation.images.main": image, "observation.images.wrist": image}
+    actions = {"action": PolicyFeature(FeatureType.ACTION, (4,))}
+    cfg = TFDBCConfig(device="cpu", push_to_hub=False, input_features=dict(cameras), output_features=actions)
+    main = {"embedding_key": "observation.embeddings.main", "shape": [3, SIZE, SIZE]}
+    record = {"cameras": {"observation.images.main": main}}
     with pytest.raises(
         EmbeddingsMismatchError,
         match=r"dataset ds has embeddings of cameras \['observation.images.main'\] but not of "
@@ -209,8 +212,14 @@ def test_an_interrupted_pass_resumes_and_never_looks_complete(
     demos, encoder_dir, embedded, tmp_path, monkeypatch
 ):
     out = tmp_path / "resumed"
-    cfg = EmbedConfig(repo_id="local/drawer", root=str(demos), encoder=str(encoder_dir), out_root=str(out),
-                      num_workers=0, chunk_frames=64)  # fmt: skip
+    cfg = EmbedConfig(
+        repo_id="local/drawer",
+        root=str(demos),
+        encoder=str(encoder_dir),
+        out_root=str(out),
+        num_workers=0,
+        chunk_frames=64,
+    )
     real, calls = embed_mod._embed_chunk, []
 
     def crash_on_the_third(*args, **kwargs):  # noqa: ANN202
@@ -235,20 +244,22 @@ def test_an_interrupted_pass_resumes_and_never_looks_complete(
     for i in range(0, a.num_frames, 37):
         torch.testing.assert_close(a[i]["observation.embeddings.image"], b[i]["observation.embeddings.image"])
     with pytest.raises(
-        FileExistsError, match=r"already exists; choose another --root or pass --overwrite=true"
+        FileExistsError, match=r"already exists; choose another --out_root or pass --overwrite=true"
     ):
         embed_dataset(cfg)
 
 
 def test_fanuc_two_cameras_and_a_hub_id_read_from_lerobots_cache(tmp_path, monkeypatch, encoder_dir):
-    """The Fanuc conversion (two cameras + state) embeds both cameras; the source named by its Hub id alone is
-    read offline from LeRobot's cache (HF_LEROBOT_HOME/<repo_id>), where a Hub download puts it."""
+    """The Fanuc conversion (two cameras + state) embeds both cameras; the source named by its Hub id alone
+    is read offline from LeRobot's cache (HF_LEROBOT_HOME/<repo_id>), where a Hub download puts it."""
     from lerobot_tfd.datasets.fanuc import FanucConfig, convert
     from tests.fanuc_fixtures import REAL_FIXTURE
 
     home = tmp_path / "lerobot_home"
-    converted, _ = convert(FanucConfig(src=str(REAL_FIXTURE), repo_id="user/fanuc", root=str(home / "user" / "fanuc"),
-                                       video=False))  # fmt: skip
+    fanuc = FanucConfig(
+        src=str(REAL_FIXTURE), repo_id="user/fanuc", root=str(home / "user" / "fanuc"), video=False
+    )
+    converted, _ = convert(fanuc)
     code = (
         "from lerobot_tfd.datasets.embed import EmbedConfig, embed_dataset\n"
         f"embed_dataset(EmbedConfig(repo_id='user/fanuc', encoder={str(encoder_dir)!r}, num_workers=0))\n"
@@ -271,18 +282,141 @@ def test_fanuc_two_cameras_and_a_hub_id_read_from_lerobots_cache(tmp_path, monke
 
 def test_the_cli_refuses_what_it_cannot_embed(tmp_path, demos):
     env = dict(os.environ, HF_HUB_OFFLINE="1")
-    args = [str(BIN / "lerobot-tfd-embed"), "--repo_id=local/drawer", f"--root={demos}", "--encoder=mvp-vits16",
-            "--encoder_image_size=40", f"--out_root={tmp_path / 'x'}"]  # fmt: skip
+    args = [
+        str(BIN / "lerobot-tfd-embed"),
+        "--repo_id=local/drawer",
+        f"--root={demos}",
+        "--encoder=mvp-vits16",
+        "--encoder_weights=random",
+        "--encoder_image_size=40",
+        f"--out_root={tmp_path / 'x'}",
+    ]
     out = subprocess.run(args, capture_output=True, text=True, env=env, timeout=300)
-    assert out.returncode != 0 and "`image_size` must be a multiple of the patch size 16" in out.stderr
+    assert out.returncode == 1 and "Traceback" not in out.stderr, out.stderr[-3000:]
+    last = out.stderr.strip().splitlines()[-1]
+    assert (
+        last.startswith("lerobot-tfd-embed: ")
+        and "`image_size` must be a multiple of the patch size 16" in last
+    )
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
     features = dict(LeRobotDatasetMetadata("local/drawer", root=demos).features)
-    features["observation.image"] = dict(
-        features["observation.image"], shape=[SIZE, SIZE, 1]
-    )  # a depth camera
+    # a depth camera
+    features["observation.image"] = dict(features["observation.image"], shape=[SIZE, SIZE, 1])
     with pytest.raises(
         EmbeddingsMismatchError,
         match=r"dataset d: cameras \{'observation.image': \(1, 48, 48\)\} are not RGB",
     ):
         embed_mod.check_rgb(features, ["observation.image"], "d")
+
+
+def _tree(root: Path) -> dict[str, int]:
+    return {str(p.relative_to(root)): p.stat().st_size for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture
+def no_dataset_read(monkeypatch) -> None:
+    """Opening the source dataset fails the test: what is refused must be refused before that."""
+
+    def refuse(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        raise AssertionError(f"the source dataset was opened: {args}")
+
+    monkeypatch.setattr(embed_mod, "LeRobotDataset", refuse)
+
+
+def test_an_output_over_its_source_is_refused_whatever_overwrite_says(
+    demos, tmp_path, monkeypatch, no_dataset_read
+):
+    before = _tree(demos)
+    for out, relation in ((demos, "is"), (demos / "emb", "is inside"), (demos.parent, "contains")):
+        cfg = EmbedConfig(repo_id="local/drawer", root=str(demos), out_root=str(out), overwrite=True)
+        with pytest.raises(ValueError, match=rf"{relation} the source .*choose another --out_root$"):
+            embed_dataset(cfg)
+    # the default out_root, HF_LEROBOT_HOME/<out_repo_id>, over the source: named by the source's Hub id ...
+    monkeypatch.setattr(embed_mod, "HF_LEROBOT_HOME", tmp_path / "home")
+    cfg = EmbedConfig(repo_id="local/drawer", out_repo_id="local/drawer", overwrite=True)
+    with pytest.raises(
+        ValueError, match=r"\(--repo_id \(in LeRobot's cache\)\).*--out_root \(or --out_repo_id\)"
+    ):
+        embed_dataset(cfg)
+    # ... or by its --root
+    monkeypatch.setattr(embed_mod, "HF_LEROBOT_HOME", demos.parent)
+    cfg = EmbedConfig(repo_id="local/drawer", root=str(demos), out_repo_id=demos.name, overwrite=True)
+    with pytest.raises(ValueError, match=rf"output {demos} is the source {demos} \(--root\)"):
+        embed_dataset(cfg)
+    assert _tree(demos) == before
+
+
+def test_a_missing_root_is_named_as_such_without_asking_the_hub(tmp_path, no_dataset_read):
+    missing = tmp_path / "nope"
+    with pytest.raises(FileNotFoundError, match=rf"--root {missing} does not exist: a missing local root"):
+        embed_dataset(EmbedConfig(repo_id="local/drawer", root=str(missing), out_root=str(tmp_path / "out")))
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match=r"empty holds no LeRobotDataset \(no meta/info.json\)"):
+        embed_dataset(EmbedConfig(repo_id="local/drawer", root=str(tmp_path / "empty")))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty"]
+
+
+def test_a_backbone_without_weights_is_refused_before_anything_is_read_or_written(
+    demos, tmp_path, no_dataset_read
+):
+    out = tmp_path / "out"
+    cfg = EmbedConfig(repo_id="local/drawer", root=str(demos), encoder="r3m-resnet18", out_root=str(out))
+    with pytest.raises(MissingWeightsError, match=r"'r3m-resnet18' has no pretrained weights") as err:
+        embed_dataset(cfg)
+    assert "--encoder_weights=<its original checkpoint>" in str(err.value)
+    assert "--encoder_weights=random" in str(err.value)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_random_weights_on_purpose_are_embedded_and_recorded(demos, tmp_path):
+    cfg = EmbedConfig(
+        repo_id="local/drawer",
+        root=str(demos),
+        encoder="r3m-resnet18",
+        encoder_weights="random",
+        encoder_image_size=SIZE,
+        out_root=str(tmp_path / "out"),
+        num_workers=0,
+    )
+    record = json.loads((embed_dataset(cfg) / "meta" / "tfd_embeddings.json").read_text())
+    assert (
+        record["encoder"]["encoder_weights"] == "random" and record["encoder"]["backbone"] == "r3m-resnet18"
+    )
+    assert list(tmp_path.iterdir()) == [tmp_path / "out"]  # the resumable work is gone with it
+
+
+def test_the_cli_prints_each_refusal_as_one_line(demos, tmp_path):
+    """`main()` as the console script runs it: each bad input ends in `sys.exit("lerobot-tfd-embed: ...")` --
+    one line on stderr and exit status 1 (the subprocess run above shows the status)."""
+    cases = {
+        "choose another --out_root": [f"--root={demos}", f"--out_root={demos}", "--overwrite=true"],
+        "a missing local root": [f"--root={tmp_path / 'nope'}", f"--out_root={tmp_path / 'out'}"],
+        "`--encoder_weights=random`": [
+            f"--root={demos}",
+            "--encoder=r3m-resnet18",
+            f"--out_root={tmp_path / 'o'}",
+        ],
+    }
+    for words, argv in cases.items():
+        with pytest.raises(SystemExit) as done:
+            embed_mod.main(["--repo_id=local/drawer", *argv])
+        assert isinstance(done.value.code, str) and "\n" not in done.value.code, done.value.code
+        assert done.value.code.startswith("lerobot-tfd-embed: ") and words in done.value.code
+    assert not (tmp_path / "out").exists() and not (tmp_path / "o").exists()
+
+
+def test_a_killed_writers_partial_chunk_is_never_read_and_is_cleaned(tmp_path):
+    manifest = {"encoder": {"backbone": "x"}, "source": "s", "frames": 4, "cameras": ["observation.image"]}
+    work = embed_mod.EmbeddingWork(tmp_path / "out", manifest)
+    work.save(0, {"observation.image": torch.ones(2, 3), "index": torch.tensor([0, 1])})
+    # a writer killed inside `rundir.atomic_file` leaves its partial file under a temporary name (its pid)
+    partial = work.dir / ".chunk-000000002.safetensors.tmp-4194303"
+    partial.write_bytes(b"\x00" * 100)
+    assert work.done(0) and not work.done(2)
+    again = embed_mod.EmbeddingWork(tmp_path / "out", manifest)  # the work taken up again
+    assert not partial.exists() and again.done(0) and not again.done(2)
+    assert json.loads((again.dir / "manifest.json").read_text()) == manifest
+    again.save(2, {"observation.image": torch.zeros(2, 3), "index": torch.tensor([2, 3])})
+    index, embeddings = again.load_all(["observation.image"], 4)
+    assert index.tolist() == [0, 1, 2, 3] and embeddings["observation.image"].shape == (4, 3)
