@@ -167,3 +167,19 @@ def test_default_budget_evaluates_episodes_as_long_as_its_demonstrations(tmp_pat
     full = {s.name: s.argv for s in plan(DemoConfig(output_dir=str(tmp_path / "f"), budget="full"))}
     assert not any(a.startswith("--max_steps") for a in full["record"])  # the protocol's 500 steps
     assert not any(a.startswith("--env.episode_length") for a in full["eval_base"])
+
+
+def test_a_base_without_weights_is_refused_at_config_time_and_random_is_passed_on(tmp_path):
+    from lerobot_tfd.encoders import MissingWeightsError
+
+    with pytest.raises(MissingWeightsError, match=r"`--base=r3m-resnet18` has no pretrained weights") as err:
+        DemoConfig(base="r3m-resnet18")
+    assert "--base_weights=<checkpoint>" in str(err.value) and "--base_weights=random" in str(err.value)
+    with pytest.raises(ValueError, match=r"pass --embed=false"):  # each step would draw other random weights
+        DemoConfig(base="r3m-resnet18", base_weights="random")
+    cfg = DemoConfig(output_dir=str(tmp_path), base="r3m-resnet18", base_weights="random", embed=False)
+    by_name = {s.name: s.argv for s in plan(cfg)}
+    assert "--encoder_weights=random" in by_name["finetune"]
+    assert "--policy.encoder_weights=random" in by_name["bc_base"]
+    assert not any("encoder_weights" in a for a in by_name["bc_tfd"])  # the fine-tuned encoder has its own
+    assert '--encoder_weights={"base": "random"}' in by_name["analysis"]
