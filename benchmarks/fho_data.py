@@ -105,7 +105,8 @@ def keep_ahead(root: Path, source: str, steps: int) -> dict:
     from lerobot_tfd import FusionConfig, TFDEncoder, TFDModel
     from lerobot_tfd.data.fho_dataset import FHODataset, fho_collate
     from lerobot_tfd.fusion import TFDCriterion
-    from lerobot_tfd.train import EpochSampler, make_adamw
+    from lerobot_tfd.train import make_adamw
+    from lerobot_tfd.train_progress import EpochSampler
 
     torch.manual_seed(0)
     ds = FHODataset(root, "train", num_frames=8, image_size=112, source=source)

@@ -1,6 +1,7 @@
 """Training-step cost of the Task Fusion Decoder next to its encoder, in one run.
 
-    .venv/bin/python benchmarks/fusion_step.py [--steps 4] [--backbones r3m-resnet18 mvp-vits16] [--sizes 224 112]
+    .venv/bin/python benchmarks/fusion_step.py [--steps 4] [--backbones r3m-resnet18 mvp-vits16] \\
+        [--sizes 224 112]
 
 For each backbone and image size, on the same clips (batch 4, 8 frames): one training step (forward, backward,
 AdamW step) of `TFDModel` + `TFDCriterion` (all three tasks, default decoder: 4 layers, d_model 256) against
@@ -101,8 +102,8 @@ def sync(device: str) -> None:
 def measure_memory(variant: str, backbone: str, size: int, device: str) -> float:
     """Peak memory (MiB) of 2 training steps of one variant, in a fresh process."""
     code = (
-        f"import benchmarks.fusion_step as f; print('MEM', f._memory_child({variant!r}, {backbone!r}, {size}, "
-        f"{device!r}))"
+        "import benchmarks.fusion_step as f; "
+        f"print('MEM', f._memory_child({variant!r}, {backbone!r}, {size}, {device!r}))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=1200)
     line = [ln for ln in out.stdout.splitlines() if ln.startswith("MEM")]
@@ -162,8 +163,8 @@ def main() -> None:
         f"step = forward + backward + AdamW (fused, as lerobot-tfd-train)"
     )
     print(
-        f"{'backbone':<28}{'size':>5}{'encoder+linear s':>18}{'TFDModel s':>12}{'ratio':>8}{'step mem lin MiB':>18}"
-        f"{'step mem TFD MiB':>18}  target"
+        f"{'backbone':<28}{'size':>5}{'encoder+linear s':>18}{'TFDModel s':>12}{'ratio':>8}"
+        f"{'step mem lin MiB':>18}{'step mem TFD MiB':>18}  target"
     )
     rows = []
     for backbone in args.backbones:
@@ -204,7 +205,8 @@ def main() -> None:
             ok = "ok" if row["ratio"] <= TARGET else "MISSED"
             print(
                 f"{backbone:<28}{size:>5}{lin:>18.3f}{tfd:>12.3f}{row['ratio']:>8.3f}"
-                f"{mem.get('linear', float('nan')):>18.0f}{mem.get('tfd', float('nan')):>18.0f}  <= {TARGET} {ok}"
+                f"{mem.get('linear', float('nan')):>18.0f}{mem.get('tfd', float('nan')):>18.0f}"
+                f"  <= {TARGET} {ok}"
             )
     worst = max(r["ratio"] for r in rows)
     print(f"worst ratio {worst:.3f} (target <= {TARGET}: {'met' if worst <= TARGET else 'MISSED'})")

@@ -3,29 +3,27 @@
     lerobot-tfd-eval-fho --run=outputs/tfd/<run> [--split=val] [--data_root=...]
 
 Reports OSCC accuracy, the PNR localisation error in seconds twice -- `pnr_error_official_s`, exactly as
-Ego4D's `keyframe_distance` computes it (predicted index k mapped to (end - start) / T * k, fps from the clip's
-own frames and seconds), comparable with published numbers, and `pnr_error_exact_s`, measured with the frames
-that were really sampled -- and SCOD COCO AP / AP50 / AP75 per class. Writes `<run>/eval_<split>.json`.
+Ego4D's `keyframe_distance` computes it (predicted index k mapped to (end - start) / T * k, fps from the
+clip's own frames and seconds), comparable with published numbers, and `pnr_error_exact_s`, measured with the
+frames that were really sampled -- and SCOD COCO AP / AP50 / AP75 per class. Writes `<run>/eval_<split>.json`.
 """
 
-# No `from __future__ import annotations`: LeRobot's `parser.wrap` reads the config class off the annotation.
+from __future__ import annotations
 
-import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
-import draccus
 import torch
-from safetensors.torch import load_file
 from torch.utils.data import DataLoader
 
 from lerobot_tfd.cli import run_cli
 from lerobot_tfd.data.fho_dataset import FHODataset, fho_collate
 from lerobot_tfd.data.metrics import FHOMetrics
-from lerobot_tfd.encoders import TFDEncoder
 from lerobot_tfd.fusion import TFDModel
-from lerobot_tfd.train import CHECKPOINTS, LAST, TrainConfig
+from lerobot_tfd.rundir import atomic_write_json
+from lerobot_tfd.train_checkpoints import find_checkpoint, load_model, read_train_config
 
 logger = logging.getLogger(__name__)
 
@@ -51,45 +49,33 @@ class EvalFHOConfig:
     output: str | None = None
 
 
-def load_run(run: str | Path) -> tuple[TFDModel, TrainConfig, Path]:
-    """(model with the checkpoint's weights, its training config, checkpoint path) -- built without touching the
-    original encoder checkpoint or the network."""
-    path = Path(run).expanduser()
-    ckpt = path / CHECKPOINTS / LAST if (path / CHECKPOINTS).is_dir() else path
-    if not (ckpt / "model.safetensors").is_file() or not (ckpt / "training_state.json").is_file():
-        raise FileNotFoundError(
-            f"{run}: no TFD checkpoint (expected {ckpt}/model.safetensors and training_state.json)"
-        )
-    ckpt = ckpt.resolve()
-    saved = json.loads((ckpt / "train_config.json").read_text())
-    saved.pop("tasks", None)  # older runs kept a copy of `decoder.tasks` at the top level
-    cfg = draccus.decode(TrainConfig, saved)
-    state = json.loads((ckpt / "training_state.json").read_text())
-    encoder = TFDEncoder(**state["encoder_args"])
-    model = TFDModel(encoder, cfg.decoder)
-    weights = load_file(str(ckpt / "model.safetensors"))
-    model.load_state_dict({k.removeprefix("model."): v for k, v in weights.items() if k.startswith("model.")})
-    return model.eval(), cfg, ckpt
+def load_run(run: str | Path) -> tuple[TFDModel, dict[str, Any], Path]:
+    """(model with the checkpoint's weights, the run's settings as saved, checkpoint path) of `run` -- a
+    `lerobot-tfd-train` output or one of its checkpoints -- built without touching the original encoder
+    checkpoint or the network. The model's decoder settings are `model.config`."""
+    ckpt = find_checkpoint(run)
+    return load_model(ckpt), read_train_config(ckpt), ckpt
 
 
 @torch.no_grad()
 def evaluate(cfg: EvalFHOConfig) -> dict:
-    model, train_cfg, ckpt = load_run(cfg.run)
+    model, saved, ckpt = load_run(cfg.run)
+    decoder = model.config
     dataset = FHODataset(
-        cfg.data_root or train_cfg.data.root,
+        cfg.data_root or saved["data"]["root"],
         cfg.split,
-        num_frames=train_cfg.decoder.num_frames,
+        num_frames=decoder.num_frames,
         image_size=model.encoder.image_size,
         train=False,
-        tasks=train_cfg.decoder.active_tasks,
+        tasks=decoder.active_tasks,
         source=cfg.source,
-        classes=tuple(train_cfg.decoder.scod_classes),
-        max_boxes=train_cfg.decoder.num_scod_tokens,
+        classes=tuple(decoder.scod_classes),
+        max_boxes=decoder.num_scod_tokens,
     )
     loader = DataLoader(
         dataset, batch_size=cfg.batch_size, num_workers=cfg.num_workers, collate_fn=fho_collate
     )
-    metrics = FHOMetrics(train_cfg.decoder.scod_classes)
+    metrics = FHOMetrics(decoder.scod_classes)
     for i, batch in enumerate(loader):
         if cfg.max_batches is not None and i >= cfg.max_batches:
             break
@@ -101,7 +87,7 @@ def evaluate(cfg: EvalFHOConfig) -> dict:
         **metrics.compute(),
     }
     out = Path(cfg.output) if cfg.output else Path(cfg.run) / f"eval_{cfg.split}.json"
-    out.write_text(json.dumps(result, indent=2))
+    atomic_write_json(out, result)
     return result
 
 

@@ -1,34 +1,35 @@
 """`lerobot-tfd-train`: fine-tune a visual encoder with the Task Fusion Decoder on FHO clips.
 
-    lerobot-tfd-train --encoder=r3m-resnet18 --data.root=data/sim_fho --decoder.tasks=all --steps=2000 --batch_size=8
+    lerobot-tfd-train --encoder=r3m-resnet18 --data.root=data/sim_fho --decoder.tasks=all --steps=2000 \\
+        --batch_size=8
     accelerate launch --num_processes=4 -m lerobot_tfd.train --encoder=egovlp-timesformer \\
         --encoder_weights=egovlp.pth --data.root=/data/ego4d/v1 --batch_size=16 --steps=60000
 
 One readable loop (nanoGPT's shape) on HF Accelerate, so the same command runs on a CPU, a GPU, or several
 GPUs and machines. Each step: a batch of contract samples (`lerobot_tfd.data.contract`) -> `TFDModel` ->
 `TFDCriterion` (OSCC CE, PNR KL, SCOD set loss, uncertainty-weighted) -> backward -> clip -> AdamW ->
-schedule. Checkpoints (`output_dir/checkpoints/<step>/`, `last` -> newest) are written atomically and hold
-everything a resumed run needs to continue exactly: weights (safetensors), optimizer, scheduler, RNG states
-and the position in the data. At the end the fine-tuned encoder -- the decoder dropped -- is saved as a
-`TFDEncoder` in `output_dir/encoder/` with a model card, and optionally pushed to the Hub.
+schedule. Checkpoints (`output_dir/checkpoints/<step>/`, `last` -> newest; `lerobot_tfd.train_checkpoints`)
+are written atomically and hold everything a resumed run needs to continue exactly: weights (safetensors),
+optimizer, scheduler, RNG states and the position in the data (`lerobot_tfd.train_progress.TrainState`). At
+the end the fine-tuned encoder -- the decoder dropped -- is saved as a `TFDEncoder` in `output_dir/encoder/`
+with a model card, and optionally pushed to the Hub.
 """
 
+from __future__ import annotations
+
 import dataclasses
-import json
 import logging
 import math
-import os
-import time
-from collections import defaultdict
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors.torch import load_file, save_file
-from torch.utils.data import DataLoader, Sampler, Subset
+from accelerate import Accelerator
+from accelerate.utils import DistributedDataParallelKwargs, gather_object, send_to_device
+from torch.utils.data import DataLoader, Subset
 from tqdm import tqdm
 
 from lerobot_tfd.cli import run_cli
@@ -36,12 +37,18 @@ from lerobot_tfd.data.fho_dataset import EmptySplitError, FHODataset, fho_collat
 from lerobot_tfd.data.metrics import FHOMetrics
 from lerobot_tfd.encoders import load_encoder
 from lerobot_tfd.fusion import FusionConfig, TFDCriterion, TFDModel
-from lerobot_tfd.rundir import atomic_dir, check_same_settings, clean_stale_in
+from lerobot_tfd.rundir import atomic_dir, atomic_write_json, check_same_settings, clean_stale_in
+from lerobot_tfd.train_checkpoints import (
+    CHECKPOINTS,
+    Trainable,
+    last_checkpoint,
+    load_checkpoint,
+    read_train_config,
+    save_checkpoint,
+)
+from lerobot_tfd.train_progress import EpochSampler, RunningLog, SkipLog, TrainState
 
 logger = logging.getLogger("lerobot_tfd.train")
-
-CHECKPOINTS = "checkpoints"
-LAST = "last"
 
 
 @dataclass
@@ -86,16 +93,19 @@ class TrainConfig:
         encoder: backbone name, saved TFDEncoder directory or Hub id.
         encoder_weights: original R3M / MVP / EgoVLP checkpoint to import into the backbone.
         decoder: Task Fusion Decoder settings (`--decoder.num_layers=...`): `decoder.tasks` is the task set
-            (`all`, `time` = OSCC + PNR, `spatial` = SCOD; the paper's ablations) and `decoder.num_frames` is T.
+            (`all`, `time` = OSCC + PNR, `spatial` = SCOD; the paper's ablations) and `decoder.num_frames`
+            is T.
         data: FHO data settings (`--data.root=...`).
         freeze_encoder: train only the decoder (a probe; the paper fine-tunes the encoder).
         steps, batch_size, grad_accum_steps: optimizer steps, clips per process and step, accumulation.
         lr: AdamW learning rate (paper: 3e-5); `encoder_lr` / `decoder_lr` override it per part.
         scheduler: `cosine` (to 0 over `steps`, after `warmup_steps`) or `constant`.
-        mixed_precision: `auto` (bf16 on a GPU that has it, else fp16 on GPU, none on CPU), `no`, `fp16`, `bf16`.
+        mixed_precision: `auto` (bf16 on a GPU that has it, else fp16 on GPU, none on CPU), `no`, `fp16`,
+            `bf16`.
         save_freq, log_freq, eval_freq: in optimizer steps; `eval_freq=0` validates once, at the end.
         eval_max_batches: cap on validation batches (default: the whole split).
-        output_dir: run directory (default `outputs/tfd/<date>_<encoder>_<tasks>`); must be new unless `resume`.
+        output_dir: run directory (default `outputs/tfd/<date>_<encoder>_<tasks>`); must be new unless
+            `resume`.
         resume: continue the run in `output_dir` from its last checkpoint.
         push_to_hub, repo_id, private: publish the fine-tuned encoder.
     """
@@ -169,94 +179,6 @@ class NonFiniteLossError(RuntimeError):
     """A loss became NaN or infinite; the message names the step, the clips and the last good checkpoint."""
 
 
-# ---------------------------------------------------------------------------------------------- data order
-class EpochSampler(Sampler[int]):
-    """A permutation of the dataset fixed by (seed, epoch), so a resumed run replays the same order."""
-
-    def __init__(self, size: int, seed: int) -> None:
-        self.size, self.seed, self.epoch = size, seed, 0
-
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = epoch
-
-    def __iter__(self) -> Iterator[int]:
-        gen = torch.Generator().manual_seed(self.seed * 100_003 + self.epoch)
-        return iter(torch.randperm(self.size, generator=gen).tolist())
-
-    def __len__(self) -> int:
-        return self.size
-
-
-class SkipLog:
-    """Clips left out for unreadable frames (`--data.skip_bad`): unique clip ids by split and reason, merged over
-    the processes for the end report and `train_summary.json`. Batches with no readable clip on some process
-    are skipped on every process (they cannot make a step) and counted too."""
-
-    def __init__(self, saved: dict | None = None) -> None:
-        self.clips: dict[str, dict[str, set[str]]] = defaultdict(lambda: defaultdict(set))
-        self.empty_batches = 0
-        for split, reasons in (saved or {}).get("clips", {}).items():
-            for reason, ids in reasons.items():
-                self.clips[split][reason] |= set(ids)
-        self.empty_batches = int((saved or {}).get("empty_batches", 0))
-
-    def add(self, skipped: list[dict]) -> None:
-        for s in skipped:
-            self.clips[s["split"]][s["reason"]].add(s["clip_id"])
-
-    def merged(self, accelerator: Any) -> dict[str, Any]:
-        """The union over the processes as JSON (a collective: every process must call it)."""
-        from accelerate.utils import gather_object
-
-        union = SkipLog()
-        for part in gather_object([self.to_json()]):
-            other = SkipLog(part)
-            for split, reasons in other.clips.items():
-                for reason, ids in reasons.items():
-                    union.clips[split][reason] |= ids
-            union.empty_batches = max(union.empty_batches, other.empty_batches)
-        return union.to_json()
-
-    def to_json(self) -> dict[str, Any]:
-        clips = {
-            split: {r: sorted(ids) for r, ids in reasons.items()} for split, reasons in self.clips.items()
-        }
-        return {"clips": clips, "empty_batches": self.empty_batches}
-
-    @staticmethod
-    def report(merged: dict[str, Any]) -> dict[str, Any]:
-        """What `train_summary.json` says: clips by split and reason (with up to 100 ids each)."""
-        return {
-            "unreadable_clips": {
-                split: {reason: {"clips": len(ids), "ids": ids[:100]} for reason, ids in reasons.items()}
-                for split, reasons in merged["clips"].items()
-            },
-            "batches_without_readable_clips": merged["empty_batches"],
-        }
-
-
-@dataclass
-class TrainState:
-    """Where a run is: optimizer steps done, the epoch and the batches of it consumed, the log history and the
-    last checkpoint written (saved in every checkpoint's `training_state.json`)."""
-
-    step: int = 0
-    epoch: int = 0
-    batch_in_epoch: int = 0
-    history: list[dict] = field(default_factory=list)
-    last_checkpoint: Path | None = None
-    skips: SkipLog = field(default_factory=SkipLog)
-
-    def position(self) -> dict[str, Any]:
-        return {"epoch": self.epoch, "batch_in_epoch": self.batch_in_epoch, "history": self.history}
-
-    def restore(self, saved: dict, checkpoint: Path) -> None:
-        self.step, self.epoch = saved["step"], saved["epoch"]
-        self.batch_in_epoch, self.history = saved["batch_in_epoch"], saved["history"]
-        self.skips = SkipLog(saved.get("skipped"))
-        self.last_checkpoint = checkpoint
-
-
 @dataclass
 class Loaders:
     train_set: FHODataset
@@ -326,76 +248,26 @@ def build_loaders(cfg: TrainConfig, image_size: int, rank: int = 0, processes: i
     return Loaders(train_set, val_set, sampler, train, val)
 
 
-# ---------------------------------------------------------------------------------------------- checkpoints
-def save_checkpoint(
-    out: Path,
-    step: int,
-    model: TFDModel,
-    criterion: TFDCriterion,
-    optimizer: torch.optim.Optimizer,
-    scheduler: Any,
-    state: dict,
-    cfg: TrainConfig,
-) -> Path:
-    """Write `checkpoints/<step>/` atomically, then point `checkpoints/last` at it."""
-    ckpts = out / CHECKPOINTS
-    final = ckpts / f"{step:06d}"
-    with atomic_dir(final, what="checkpoint") as tmp:
-        weights = {f"model.{k}": v.contiguous() for k, v in model.state_dict().items()}
-        weights |= {f"criterion.{k}": v.contiguous() for k, v in criterion.state_dict().items()}
-        save_file(weights, str(tmp / "model.safetensors"))
-        torch.save(optimizer.state_dict(), tmp / "optimizer.pt")
-        (tmp / "scheduler.json").write_text(json.dumps(scheduler.state_dict()))
-        rng = {"torch": torch.get_rng_state()}
-        if torch.cuda.is_available():
-            rng |= {f"cuda_{i}": s for i, s in enumerate(torch.cuda.get_rng_state_all())}
-        save_file(rng, str(tmp / "rng_state.safetensors"))
-        (tmp / "training_state.json").write_text(json.dumps({**state, "step": step}, indent=2))
-        (tmp / "train_config.json").write_text(json.dumps(config_to_dict(cfg), indent=2))
-    link_tmp = ckpts / f".{LAST}.tmp"
-    link_tmp.unlink(missing_ok=True)
-    link_tmp.symlink_to(final.name)
-    os.replace(link_tmp, ckpts / LAST)
-    return final
-
-
-def _with_prefix(weights: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:
-    return {k.removeprefix(prefix): v for k, v in weights.items() if k.startswith(prefix)}
-
-
-def load_checkpoint(
-    path: Path, model: TFDModel, criterion: TFDCriterion, optimizer: torch.optim.Optimizer, scheduler: Any
-) -> dict:
-    weights = load_file(str(path / "model.safetensors"))
-    model.load_state_dict(_with_prefix(weights, "model."), strict=True)
-    criterion.load_state_dict(_with_prefix(weights, "criterion."), strict=True)
-    optimizer.load_state_dict(torch.load(path / "optimizer.pt", weights_only=True, map_location="cpu"))
-    scheduler.load_state_dict(json.loads((path / "scheduler.json").read_text()))
-    rng = load_file(str(path / "rng_state.safetensors"))
-    torch.set_rng_state(rng["torch"])
-    if torch.cuda.is_available() and "cuda_0" in rng:
-        torch.cuda.set_rng_state_all([rng[f"cuda_{i}"] for i in range(torch.cuda.device_count())])
-    return json.loads((path / "training_state.json").read_text())
-
-
 def config_to_dict(cfg: TrainConfig) -> dict:
     return dataclasses.asdict(cfg)
 
 
 def check_output_dir(out: Path, cfg: TrainConfig) -> Path | None:
-    """The checkpoint to resume from (None for a new run); a clear error for a used directory or other settings."""
+    """The checkpoint to resume from (None for a new run); a clear error for a used directory or other
+    settings."""
     if not cfg.resume:
         if out.exists() and any(out.iterdir()):
             raise FileExistsError(
                 f"output directory {out} exists; pass --resume=true to continue it, or another --output_dir"
             )
         return None
-    last = out / CHECKPOINTS / LAST
-    if not last.exists():
-        raise FileNotFoundError(f"--resume=true but {out} has no checkpoint ({last} is missing)")
-    saved = json.loads((last / "train_config.json").read_text())
-    check_same_settings(saved, config_to_dict(cfg), TrainConfig.RESUME_KEYS, what=str(out))
-    return last.resolve()
+    last = last_checkpoint(out)
+    if last is None:
+        raise FileNotFoundError(
+            f"--resume=true but {out} has no checkpoint ({out / CHECKPOINTS / 'last'} is missing)"
+        )
+    check_same_settings(read_train_config(last), config_to_dict(cfg), TrainConfig.RESUME_KEYS, what=str(out))
+    return last
 
 
 # ---------------------------------------------------------------------------------------------- helpers
@@ -428,27 +300,23 @@ def mixed_precision(setting: str) -> str:
     return "bf16" if torch.cuda.is_bf16_supported() else "fp16"
 
 
-def make_accelerator(cfg: TrainConfig) -> Any:
-    from accelerate import Accelerator
-    from accelerate.utils import DistributedDataParallelKwargs
-
+def make_accelerator(cfg: TrainConfig) -> Accelerator:
     return Accelerator(
         mixed_precision=mixed_precision(cfg.mixed_precision),
         gradient_accumulation_steps=cfg.grad_accum_steps,
         # Masked tasks skip heads, so some parameters get no gradient in a step.
         kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)],
         step_scheduler_with_optimizer=False,
-        cpu=not torch.cuda.is_available(),  # lets torchrun / accelerate launch run several CPU processes (gloo)
+        # lets torchrun / accelerate launch run several CPU processes (gloo)
+        cpu=not torch.cuda.is_available(),
     )
 
 
-def build_model_and_optimizer(
-    cfg: TrainConfig, accelerator: Any = None
-) -> tuple[TFDModel, TFDCriterion, torch.optim.Optimizer, torch.optim.lr_scheduler.LambdaLR]:
+def build_trainable(cfg: TrainConfig, accelerator: Accelerator | None = None) -> Trainable:
     """The encoder (imported, frozen or not), the fusion model, its criterion, AdamW and the schedule.
 
-    With several processes the criterion normalises the box losses by the boxes of all processes (DETR), summed
-    through `accelerator`."""
+    With several processes the criterion normalises the box losses by the boxes of all processes (DETR),
+    summed through `accelerator`."""
     encoder = load_encoder(cfg.encoder, weights=cfg.encoder_weights, image_size=cfg.data.image_size)
     if cfg.freeze_encoder:
         encoder.requires_grad_(False)
@@ -467,18 +335,16 @@ def build_model_and_optimizer(
         param_groups.append({"params": groups["encoder"], "lr": cfg.encoder_lr or cfg.lr})
     optimizer = make_adamw(param_groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(cfg))
-    return model, criterion, optimizer, scheduler
+    return Trainable(model, criterion, optimizer, scheduler)
 
 
 @torch.no_grad()
 def validate(
-    model: TFDModel, loader: DataLoader, accelerator: Any, cfg: TrainConfig, skips: SkipLog
+    model: TFDModel, loader: DataLoader, accelerator: Accelerator, cfg: TrainConfig, skips: SkipLog
 ) -> dict[str, float]:
-    """Perceptual metrics on the validation split: every process evaluates its own clips (`build_loaders`) with
-    the unwrapped model (no collective inside the loop), then the per-sample results are gathered and merged.
-    Unreadable clips (`--data.skip_bad`) are left out and counted in `skips`."""
-    from accelerate.utils import gather_object, send_to_device
-
+    """Perceptual metrics on the validation split: every process evaluates its own clips (`build_loaders`)
+    with the unwrapped model (no collective inside the loop), then the per-sample results are gathered and
+    merged. Unreadable clips (`--data.skip_bad`) are left out and counted in `skips`."""
     model = accelerator.unwrap_model(model)
     model.eval()
     metrics = FHOMetrics(cfg.decoder.scod_classes)
@@ -520,25 +386,22 @@ def encoder_provenance(
 
 # ---------------------------------------------------------------------------------------------- one step
 def train_step(
-    model: Any,
-    criterion: Any,
-    batch: dict,
-    optimizer: torch.optim.Optimizer,
-    accelerator: Any,
-    cfg: TrainConfig,
-    state: TrainState,
+    trainable: Trainable, batch: dict, accelerator: Accelerator, cfg: TrainConfig, state: TrainState
 ) -> dict[str, float]:
-    """One forward/backward (an optimizer step once `grad_accum_steps` batches are in), in the shape of LeRobot's
-    `update_policy`: forward, non-finite check (on every process), backward, clip, step. Returns the loss terms.
+    """One forward/backward (an optimizer step once `grad_accum_steps` batches are in), in the shape of
+    LeRobot's `update_policy`: forward, non-finite check (on every process), backward, clip, step. Returns the
+    loss terms.
     """
+    model, criterion, optimizer = trainable.model, trainable.criterion, trainable.optimizer
     with accelerator.accumulate(model):
         outputs = model(batch["frames"], batch["keyframe"])
         loss, terms = criterion(outputs, batch)
         finite = accelerator.gather(torch.isfinite(loss.detach()).reshape(1).float())
         if not bool(finite.all()):
+            values = {k: float(v.detach()) for k, v in terms.items()}
             raise NonFiniteLossError(
-                f"step {state.step + 1}: non-finite loss ({ {k: float(v.detach()) for k, v in terms.items()} }) on "
-                f"clips {list(batch['clip_id'])}; weights were not updated. The last good checkpoint is "
+                f"step {state.step + 1}: non-finite loss ({values}) on clips {list(batch['clip_id'])}; "
+                "weights were not updated. The last good checkpoint is "
                 f"{state.last_checkpoint or 'none (no checkpoint was written yet)'}."
             )
         accelerator.backward(loss)
@@ -551,47 +414,16 @@ def train_step(
     return {"loss": float(loss.detach()), **{k: float(v.detach()) for k, v in terms.items()}}
 
 
-def every_process_has_samples(accelerator: Any, batch: dict) -> bool:
+def every_process_has_samples(accelerator: Accelerator, batch: dict) -> bool:
     """Whether the batch has a readable clip on every process (a collective when there are several)."""
     n = torch.tensor([batch["frames"].shape[0] if "frames" in batch else 0], device=accelerator.device)
     return bool(accelerator.gather(n).min() > 0)
 
 
-class RunningLog:
-    """Loss terms averaged over the batches since the last log line, the clips per second, and the log itself
-    (history, console, wandb)."""
-
-    def __init__(self, wandb_run: Any = None, main: bool = True) -> None:
-        self.sums: dict[str, float] = defaultdict(float)
-        self.batches, self.clips, self.since = 0, 0, time.perf_counter()
-        self.wandb_run, self.main = wandb_run, main
-
-    def add(self, terms: dict[str, float], batch: dict, processes: int) -> None:
-        for k, v in terms.items():
-            self.sums[k] += v
-        self.batches += 1
-        self.clips += batch["frames"].shape[0] * processes
-
-    def log(self, state: TrainState, criterion: TFDCriterion, lr: float, bar: tqdm) -> None:
-        """One log line: the means since the last one, the sigmas, lr and speed; kept in `state.history`."""
-        now = time.perf_counter()
-        log = {k: v / max(1, self.batches) for k, v in self.sums.items()}
-        log |= {f"sigma_{k}": v for k, v in criterion.weighting.sigmas().items()}
-        log |= {"lr": lr, "clips_per_s": self.clips / max(now - self.since, 1e-9)}
-        self.sums.clear()
-        self.batches, self.clips, self.since = 0, 0, now
-        state.history.append({"step": state.step, **{k: round(v, 6) for k, v in log.items()}})
-        if self.main:
-            bar.set_postfix(loss=f"{log['loss']:.3f}")
-            logger.info("step %d %s", state.step, " ".join(f"{k}:{v:.4g}" for k, v in log.items()))
-            if self.wandb_run:
-                self.wandb_run.log(log, step=state.step)
-
-
 def _wandb(cfg: TrainConfig, out: Path, main: bool) -> Any:
     if not (cfg.wandb.enable and main):
         return None
-    import wandb
+    import wandb  # an optional library, only for --wandb.enable=true
 
     return wandb.init(
         project=cfg.wandb.project,
@@ -606,15 +438,15 @@ def _wandb(cfg: TrainConfig, out: Path, main: bool) -> Any:
 def finish(
     cfg: TrainConfig,
     out: Path,
-    accelerator: Any,
-    model: TFDModel,
-    criterion: TFDCriterion,
-    train_set: FHODataset,
+    accelerator: Accelerator,
+    trainable: Trainable,
+    data: Loaders,
     state: TrainState,
     val_metrics: dict[str, float],
-    val_set: FHODataset | None,
 ) -> Path:
-    """Checksums of every process's weights, the fine-tuned encoder (atomically), the summary, the push."""
+    """Checksums of every process's weights, the fine-tuned encoder (atomically), the summary, the push.
+    `trainable` holds the plain modules."""
+    model, criterion = trainable.model, trainable.criterion
     checksum = torch.stack([p.detach().double().sum() for p in model.parameters()]).sum().reshape(1)
     rank_checksums = accelerator.gather(checksum.to(accelerator.device)).cpu().tolist()
     skipped = SkipLog.report(state.skips.merged(accelerator))
@@ -627,15 +459,16 @@ def finish(
                 "%s split: %d clips skipped (%s), e.g. %s", split, entry["clips"], reason, entry["ids"][:3]
             )
     if skipped["batches_without_readable_clips"]:
-        logger.warning("%d batches had no readable clip on some process and were skipped",
-                       skipped["batches_without_readable_clips"])  # fmt: skip
+        empty = skipped["batches_without_readable_clips"]
+        logger.warning("%d batches had no readable clip on some process and were skipped", empty)
     if len(set(rank_checksums)) > 1:  # DDP keeps every process's weights in step
         logger.error("processes ended with different weights: checksums %s", rank_checksums)
     sigmas = criterion.weighting.sigmas()
     encoder = model.encoder
-    encoder.fine_tuning = encoder_provenance(cfg, train_set, state.step, sigmas, val_metrics)
+    encoder.fine_tuning = encoder_provenance(cfg, data.train_set, state.step, sigmas, val_metrics)
     with atomic_dir(encoder_dir, what="encoder") as tmp:
         encoder.save_pretrained(tmp)
+    splits = (("train", data.train_set), ("val", data.val_set))
     summary = {
         "steps": state.step,
         "sigmas": sigmas,
@@ -643,16 +476,16 @@ def finish(
         "history": state.history,
         "processes": accelerator.num_processes,
         "rank_checksums": rank_checksums,
-        "train_counts": train_set.counts(),
-        "val_counts": val_set.counts() if val_set is not None else None,
+        "train_counts": data.train_set.counts(),
+        "val_counts": data.val_set.counts() if data.val_set is not None else None,
         "skipped_annotations": {
             split: {r.file: {"unit": r.unit, "kept": r.kept, "skipped": dict(r.skipped)} for r in ds.reports}
-            for split, ds in (("train", train_set), ("val", val_set))
+            for split, ds in splits
             if ds is not None
         },
         **skipped,
     }
-    (out / "train_summary.json").write_text(json.dumps(summary, indent=2))
+    atomic_write_json(out / "train_summary.json", summary)
     logger.info("fine-tuned encoder saved to %s", encoder_dir)
     if cfg.push_to_hub:
         encoder.push_to_hub(cfg.repo_id, private=cfg.private, commit_message="TFD fine-tuned encoder")
@@ -660,14 +493,14 @@ def finish(
     return encoder_dir
 
 
-def epoch_batches(accelerator: Any, loader: Any, dataset: FHODataset, state: TrainState) -> Any:
-    """The batches of epoch `state.epoch` after the `state.batch_in_epoch` already consumed, in the order and with
-    the augmentation fixed by (seed, epoch).
+def epoch_batches(accelerator: Accelerator, loader: Any, dataset: FHODataset, state: TrainState) -> Any:
+    """The batches of epoch `state.epoch` after the `state.batch_in_epoch` already consumed, in the order and
+    with the augmentation fixed by (seed, epoch).
 
-    The epoch is set on the prepared loader explicitly: Accelerate's loader sets its sampler's epoch from its own
-    iteration counter at every `iter()`, and that counter only advances when an iteration runs to its end (the
-    loop leaves epochs with `break`) -- and `skip_first_batches` copies it. Its `set_epoch` reaches the sampler,
-    not the dataset, whose augmentation is seeded by (seed, epoch, index)."""
+    The epoch is set on the prepared loader explicitly: Accelerate's loader sets its sampler's epoch from its
+    own iteration counter at every `iter()`, and that counter only advances when an iteration runs to its end
+    (the loop leaves epochs with `break`) -- and `skip_first_batches` copies it. Its `set_epoch` reaches the
+    sampler, not the dataset, whose augmentation is seeded by (seed, epoch, index)."""
     if state.batch_in_epoch:
         loader = accelerator.skip_first_batches(loader, state.batch_in_epoch)
     loader.set_epoch(state.epoch)
@@ -676,24 +509,15 @@ def epoch_batches(accelerator: Any, loader: Any, dataset: FHODataset, state: Tra
 
 
 def checkpoint(
-    out: Path,
-    cfg: TrainConfig,
-    accelerator: Any,
-    model: Any,
-    criterion: Any,
-    optimizer: Any,
-    scheduler: Any,
-    state: TrainState,
+    out: Path, cfg: TrainConfig, accelerator: Accelerator, trainable: Trainable, state: TrainState
 ) -> None:
     """Every process waits while the main one writes `checkpoints/<step>/` (`save_checkpoint`)."""
     skipped = state.skips.merged(accelerator)
     accelerator.wait_for_everyone()
     if accelerator.is_main_process:
-        model, criterion = accelerator.unwrap_model(model), accelerator.unwrap_model(criterion)
-        extra = {"sigmas": criterion.weighting.sigmas(), "encoder_args": model.encoder.constructor_args()}
-        extra["skipped"] = skipped
+        plain = trainable.unwrapped(accelerator)
         state.last_checkpoint = save_checkpoint(
-            out, state.step, model, criterion, optimizer, scheduler, state.position() | extra, cfg
+            out, state.step, plain, state.to_json(skipped), config_to_dict(cfg)
         )
     accelerator.wait_for_everyone()
 
@@ -708,24 +532,27 @@ def run(cfg: TrainConfig) -> Path:
     if main:
         clean_stale_in(out / CHECKPOINTS)  # checkpoints half-written by processes that were killed
     torch.manual_seed(cfg.seed)
-    model, criterion, optimizer, scheduler = build_model_and_optimizer(cfg, accelerator)
-    data = build_loaders(cfg, model.encoder.image_size, accelerator.process_index, accelerator.num_processes)
-    model, criterion, optimizer, train_loader = accelerator.prepare(model, criterion, optimizer, data.train)
-    val_loader = (
-        data.val
-    )  # sharded by build_loaders, not by Accelerate (which pads shards with repeated clips)
+    built = build_trainable(cfg, accelerator)
+    data = build_loaders(
+        cfg, built.model.encoder.image_size, accelerator.process_index, accelerator.num_processes
+    )
+    model, criterion, optimizer, train_loader = accelerator.prepare(
+        built.model, built.criterion, built.optimizer, data.train
+    )
+    trainable = Trainable(model, criterion, optimizer, built.scheduler)
+    plain = trainable.unwrapped(accelerator)
+    # validation is sharded by build_loaders, not by Accelerate (which pads shards with repeated clips)
+    val_loader = data.val
     batches_per_epoch = len(train_loader)  # per process, after sharding
     if batches_per_epoch < cfg.grad_accum_steps:
         raise ValueError(
             f"{cfg.data.root}: {len(data.train_set)} training clips give {batches_per_epoch} batches of "
-            f"{cfg.batch_size} per process and epoch, fewer than grad_accum_steps={cfg.grad_accum_steps}; lower "
-            "--batch_size"
+            f"{cfg.batch_size} per process and epoch, fewer than grad_accum_steps={cfg.grad_accum_steps}; "
+            "lower --batch_size"
         )
-    unwrapped, unwrapped_criterion = accelerator.unwrap_model(model), accelerator.unwrap_model(criterion)
     state = TrainState()
     if resume_from is not None:
-        saved = load_checkpoint(resume_from, unwrapped, unwrapped_criterion, optimizer, scheduler)
-        state.restore(saved, resume_from)
+        state = TrainState.from_json(load_checkpoint(resume_from, plain), resume_from)
         logger.info(
             "resumed %s at step %d (epoch %d, batch %d)",
             resume_from,
@@ -735,9 +562,11 @@ def run(cfg: TrainConfig) -> Path:
         )
     if main:
         out.mkdir(parents=True, exist_ok=True)
-        (out / "train_config.json").write_text(json.dumps(config_to_dict(cfg), indent=2))
-        logger.info("training %s with TFD (%s) on %s: %s", cfg.encoder, cfg.decoder.tasks, cfg.data.root,
-                    data.train_set.counts())  # fmt: skip
+        atomic_write_json(out / "train_config.json", config_to_dict(cfg))
+        counts = data.train_set.counts()
+        logger.info(
+            "training %s with TFD (%s) on %s: %s", cfg.encoder, cfg.decoder.tasks, cfg.data.root, counts
+        )
     running = RunningLog(_wandb(cfg, out, main), main)
     bar = tqdm(total=cfg.steps, initial=state.step, desc="TFD fine-tuning", unit="step", disable=not main)
     val_metrics: dict[str, float] = {}
@@ -749,16 +578,16 @@ def run(cfg: TrainConfig) -> Path:
             if cfg.data.skip_bad and not every_process_has_samples(accelerator, batch):
                 state.skips.empty_batches += 1
                 continue
-            terms = train_step(model, criterion, batch, optimizer, accelerator, cfg, state)
+            terms = train_step(trainable, batch, accelerator, cfg, state)
             running.add(terms, batch, accelerator.num_processes)
             if not accelerator.sync_gradients:
                 continue
-            scheduler.step()
+            trainable.scheduler.step()
             state.step += 1
             bar.update(1)
             is_log_step = state.step % cfg.log_freq == 0 or state.step == cfg.steps
             if is_log_step:
-                running.log(state, unwrapped_criterion, scheduler.get_last_lr()[0], bar)
+                running.log(state, plain.criterion, trainable.scheduler.get_last_lr()[0], bar)
             is_eval_step = val_loader is not None and 0 < cfg.eval_freq and state.step % cfg.eval_freq == 0
             if is_eval_step and state.step < cfg.steps:
                 val_metrics = validate(model, val_loader, accelerator, cfg, state.skips)
@@ -767,7 +596,7 @@ def run(cfg: TrainConfig) -> Path:
                     logger.info("validation at step %d: %s", state.step, val_metrics)
             is_saving_step = state.step % cfg.save_freq == 0 or state.step == cfg.steps
             if is_saving_step:
-                checkpoint(out, cfg, accelerator, model, criterion, optimizer, scheduler, state)
+                checkpoint(out, cfg, accelerator, trainable, state)
             if state.step >= cfg.steps or state.batch_in_epoch >= batches_per_epoch:
                 break
         if state.batch_in_epoch >= batches_per_epoch:
@@ -777,8 +606,7 @@ def run(cfg: TrainConfig) -> Path:
         val_metrics = validate(model, val_loader, accelerator, cfg, state.skips)
         if main:
             logger.info("validation: %s", val_metrics)
-    encoder_dir = finish(cfg, out, accelerator, unwrapped, unwrapped_criterion, data.train_set, state, val_metrics,
-                         data.val_set)  # fmt: skip
+    encoder_dir = finish(cfg, out, accelerator, plain, data, state, val_metrics)
     if running.wandb_run:
         running.wandb_run.finish()
     accelerator.wait_for_everyone()

@@ -1,4 +1,5 @@
-"""The fusion trainer: exact resume, a 2-process CPU run, a non-finite loss, clear refusals, the saved encoder."""
+"""The fusion trainer: exact resume, a 2-process CPU run, a non-finite loss, clear refusals, the saved
+encoder."""
 
 from __future__ import annotations
 
@@ -12,10 +13,11 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from lerobot_tfd import TFDEncoder
+from lerobot_tfd import TFDEncoder, train_checkpoints
 from lerobot_tfd import train as train_mod
 from lerobot_tfd.fusion import FusionConfig
 from lerobot_tfd.train import DataConfig, NonFiniteLossError, TrainConfig, run
+from lerobot_tfd.train_progress import EpochSampler
 from tests.fho_fixtures import write_fixture
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -118,7 +120,9 @@ def test_time_only_run_has_no_scod_parts(fho_root, tmp_path):
 
 
 def test_non_finite_loss_stops_with_step_and_clips_and_keeps_the_checkpoint(fho_root, tmp_path, monkeypatch):
-    real_forward = train_mod.TFDCriterion.forward
+    from lerobot_tfd.fusion import TFDCriterion
+
+    real_forward = TFDCriterion.forward
     calls = {"n": 0}
 
     def poisoned(self, out, batch):
@@ -126,7 +130,7 @@ def test_non_finite_loss_stops_with_step_and_clips_and_keeps_the_checkpoint(fho_
         loss, terms = real_forward(self, out, batch)
         return (loss * float("nan"), terms) if calls["n"] == 4 else (loss, terms)
 
-    monkeypatch.setattr(train_mod.TFDCriterion, "forward", poisoned)
+    monkeypatch.setattr(TFDCriterion, "forward", poisoned)
     out = tmp_path / "nan"
     with pytest.raises(
         NonFiniteLossError,
@@ -205,17 +209,17 @@ def test_eval_fho_reproduces_the_trainers_validation(fho_root, tmp_path):
     for key in ("oscc_accuracy", "pnr_error_official_s", "pnr_error_exact_s", "scod_ap50"):
         assert result[key] == pytest.approx(summary["validation"][key], nan_ok=True), key
     assert (out / "eval_val.json").is_file()
-    model, cfg, ckpt = load_run(out)
-    assert (
-        ckpt.name == "000002" and cfg.decoder.tasks == "all" and model.encoder.backbone_name == "r3m-resnet18"
-    )
+    model, saved, ckpt = load_run(out)
+    assert ckpt.name == "000002" and model.config.tasks == "all" and saved["data"]["root"] == str(fho_root)
+    assert model.encoder.backbone_name == "r3m-resnet18" and not model.training
     with pytest.raises(FileNotFoundError, match="no TFD checkpoint"):
         load_run(tmp_path)
 
 
 def test_unreadable_clips_are_skipped_counted_and_reported(tmp_path):
-    """With skip_bad an unreadable clip is left out -- in training and in validation, never replaced by another
-    clip -- and the run's summary counts it by split and reason; validation metrics cover the readable clips."""
+    """With skip_bad an unreadable clip is left out -- in training and in validation, never replaced by
+    another clip -- and the run's summary counts it by split and reason; validation metrics cover the readable
+    clips."""
     root = tmp_path / "fho"
     write_fixture(root, "train", fmt="video", n_pos=3, n_neg=2, with_scod=False, include_real_row=False)
     write_fixture(root, "val", fmt="video", n_pos=2, n_neg=2, with_scod=False, include_real_row=False)
@@ -294,14 +298,15 @@ def test_push_to_hub_uploads_the_encoder(fho_root, tmp_path, monkeypatch):
 
 
 def test_learning_rates_per_part_and_the_schedules(fho_root, tmp_path):
-    from lerobot_tfd.train import build_model_and_optimizer, lr_lambda
+    from lerobot_tfd.train import build_trainable, lr_lambda
 
     cfg = tiny_cfg(fho_root, tmp_path / "lr", lr=1e-3, encoder_lr=1e-5, decoder_lr=1e-4, steps=10)
-    model, criterion, optimizer, _ = build_model_and_optimizer(cfg)
-    decoder_group, encoder_group = optimizer.param_groups
+    trainable = build_trainable(cfg)
+    decoder_group, encoder_group = trainable.optimizer.param_groups
     assert decoder_group["lr"] == 1e-4 and encoder_group["lr"] == 1e-5
-    assert {id(p) for p in encoder_group["params"]} == {id(p) for p in model.encoder.parameters()}
-    assert {id(p) for p in criterion.parameters()} <= {id(p) for p in decoder_group["params"]}
+    assert {id(p) for p in encoder_group["params"]} == {id(p) for p in trainable.model.encoder.parameters()}
+    assert {id(p) for p in trainable.criterion.parameters()} <= {id(p) for p in decoder_group["params"]}
+    assert trainable.scheduler.optimizer is trainable.optimizer
 
     constant = lr_lambda(tiny_cfg(fho_root, tmp_path / "c", scheduler="constant", warmup_steps=2, steps=10))
     assert [constant(s) for s in (0, 1, 2, 9)] == [0.5, 1.0, 1.0, 1.0]
@@ -329,7 +334,7 @@ def _record_epoch_order(monkeypatch) -> list[tuple[int, int]]:
 
 
 def _expected_orders(size: int, seed: int, epochs: int) -> list[list[int]]:
-    sampler = train_mod.EpochSampler(size, seed)
+    sampler = EpochSampler(size, seed)
     orders = []
     for epoch in range(epochs):
         sampler.set_epoch(epoch)
@@ -338,8 +343,8 @@ def _expected_orders(size: int, seed: int, epochs: int) -> list[list[int]]:
 
 
 def test_every_epoch_has_its_own_order_and_augmentation(fho_root, tmp_path, monkeypatch):
-    """Through Accelerate's prepared loader (what `run` iterates), epoch e draws the permutation of (seed, e) and
-    the dataset's augmentation is seeded with e -- not epoch 0's again."""
+    """Through Accelerate's prepared loader (what `run` iterates), epoch e draws the permutation of (seed, e)
+    and the dataset's augmentation is seeded with e -- not epoch 0's again."""
     seen = _record_epoch_order(monkeypatch)
     run(tiny_cfg(fho_root, tmp_path / "run", steps=12, save_freq=12))  # 10 clips, batch 2: 5 steps an epoch
     by_epoch = [[i for e, i in seen if e == epoch] for epoch in range(3)]
@@ -352,13 +357,13 @@ def test_every_epoch_has_its_own_order_and_augmentation(fho_root, tmp_path, monk
 
 
 def test_interrupted_in_a_later_epoch_resumes_exactly(fho_root, tmp_path, monkeypatch):
-    """Killed after the checkpoint of step 7 (epoch 1, batch 2 of 5), and again while writing the one of step 9:
-    the resumed run ends with the weights of an uninterrupted one, bit for bit, and the half-written checkpoint
-    folder is removed when the run starts again."""
+    """Killed after the checkpoint of step 7 (epoch 1, batch 2 of 5), and again while writing the one of step
+    9: the resumed run ends with the weights of an uninterrupted one, bit for bit, and the half-written
+    checkpoint folder is removed when the run starts again."""
     straight = tmp_path / "straight"
     run(tiny_cfg(fho_root, straight, steps=12, save_freq=1))
 
-    real_save, real_save_file = train_mod.save_checkpoint, train_mod.save_file
+    real_save, real_save_file = train_mod.save_checkpoint, train_checkpoints.save_file
     interrupted = tmp_path / "interrupted"
 
     def crash_after_step_7(out, step, *args, **kwargs):
@@ -383,10 +388,10 @@ def test_interrupted_in_a_later_epoch_resumes_exactly(fho_root, tmp_path, monkey
             raise KeyboardInterrupt("simulated kill while writing checkpoint 9")
         return real_save_file(tensors, filename, *a, **k)
 
-    monkeypatch.setattr(train_mod, "save_file", crash_inside_the_checkpoint_of_step_9)
+    monkeypatch.setattr(train_checkpoints, "save_file", crash_inside_the_checkpoint_of_step_9)
     with pytest.raises(KeyboardInterrupt):
         run(tiny_cfg(fho_root, interrupted, steps=12, save_freq=1, resume=True))
-    monkeypatch.setattr(train_mod, "save_file", real_save_file)
+    monkeypatch.setattr(train_checkpoints, "save_file", real_save_file)
     ckpts = interrupted / "checkpoints"
     assert calls["n"] == 1 and (ckpts / "last").resolve().name == "000008"
     assert [p.name for p in ckpts.glob(".000009.tmp-*")] and not (ckpts / "000009").exists()
@@ -399,7 +404,8 @@ def test_interrupted_in_a_later_epoch_resumes_exactly(fho_root, tmp_path, monkey
 
 def test_every_epoch_has_its_own_order_on_two_processes(fho_root, tmp_path):
     """Two CPU processes (gloo): in every epoch each process makes its shard of that epoch's permutation --
-    rank r the batches r and r + 2 of it (Accelerate's sharding; the 5th batch is dropped) -- not epoch 0's."""
+    rank r the batches r and r + 2 of it (Accelerate's sharding; the 5th batch is dropped) -- not epoch
+    0's."""
     env = dict(os.environ, PYTHONPATH=str(REPO_ROOT), OMP_NUM_THREADS="1")
     torchrun = str(Path(sys.executable).parent / "torchrun")
     cmd = [torchrun, "--standalone", "--nproc_per_node=2", "-m", "tests.train_epoch_order"]
@@ -434,9 +440,14 @@ def test_killed_with_sigkill_after_the_first_epoch_resumes_exactly(fho_root, tmp
     env = dict(os.environ, PYTHONPATH=str(REPO_ROOT), OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
 
     def args(out: Path) -> list[str]:
-        return [exe, "--encoder=r3m-resnet18", f"--data.root={fho_root}", "--data.image_size=32",
-                "--data.num_workers=0", "--data.val_split=null", *TINY, "--steps=13", "--batch_size=2",
-                "--save_freq=1", "--log_freq=13", "--lr=1e-3", "--seed=7", f"--output_dir={out}"]  # fmt: skip
+        data = [
+            f"--data.root={fho_root}",
+            "--data.image_size=32",
+            "--data.num_workers=0",
+            "--data.val_split=null",
+        ]
+        steps = ["--steps=13", "--batch_size=2", "--save_freq=1", "--log_freq=13", "--lr=1e-3", "--seed=7"]
+        return [exe, "--encoder=r3m-resnet18", *data, *TINY, *steps, f"--output_dir={out}"]
 
     straight = subprocess.run(
         args(tmp_path / "straight"), env=env, capture_output=True, text=True, timeout=600
