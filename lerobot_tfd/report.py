@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from lerobot_tfd.envs.metaworld_sim import MAX_EPISODE_STEPS
+from lerobot_tfd.rundir import atomic_write_json, atomic_write_text
 
 LOSS_LINE = re.compile(r"step:\S+ smpl:\S+ .*?\bloss:([-\d.eE+naN]+)")
 
@@ -157,7 +158,7 @@ class _Doc:
         self.html.append(f"<pre><code>{html.escape(text)}</code></pre>")
 
     def write(self, title: str) -> None:
-        (self.root / "report.md").write_text("\n".join(self.md))
+        atomic_write_text(self.root / "report.md", "\n".join(self.md))
         style = (
             "body{font-family:system-ui,sans-serif;max-width:980px;margin:2em auto;padding:0 1em;color:#222}"
             "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:4px 8px;font-size:14px}"
@@ -168,7 +169,7 @@ class _Doc:
             f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
             f"<style>{style}</style></head><body>{''.join(self.html)}</body></html>"
         )
-        (self.root / "report.html").write_text(doc)
+        atomic_write_text(self.root / "report.html", doc)
 
 
 def _inline(text: str) -> str:
@@ -305,7 +306,7 @@ def write_report(out: Path) -> dict:
     """Write `report.json`, `report.md` and `report.html` of the demo in `out`; returns `report.json`'s dict."""
     src = Sources.read(out)
     headline = gather(src)
-    (out / "report.json").write_text(json.dumps(headline, indent=2))
+    atomic_write_json(out / "report.json", headline)
     render(src, headline)
     return headline
 

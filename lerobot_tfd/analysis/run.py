@@ -15,7 +15,6 @@ Each encoder embeds every frame once; the embeddings feed the t-SNE, the probe, 
 
 import csv
 import dataclasses
-import json
 import logging
 import sys
 import time
@@ -36,6 +35,7 @@ from lerobot_tfd.analysis.sources import (
     spread,
 )
 from lerobot_tfd.cli import run_cli
+from lerobot_tfd.rundir import atomic_file, atomic_write_json, atomic_write_text
 
 logger = logging.getLogger("lerobot_tfd.analysis")
 
@@ -293,7 +293,7 @@ def run_analysis(cfg: AnalyzeConfig) -> dict:
         result["encoders"][label] = entry
     _write_outputs(cfg, out, frames, result, figures, rows.scenes)
     result["timings_s"]["total"] = round(time.perf_counter() - t_start, 2)
-    (out / "metrics.json").write_text(json.dumps(result, indent=2))
+    atomic_write_json(out / "metrics.json", result)
     return result
 
 
@@ -425,12 +425,12 @@ def _write_outputs(
         _write_gradcam(cfg, out, frames, result, figures.grid_cams, scenes)
         files["gradcam"] = "gradcam.png"
     if figures.mass_rows_csv:
-        with open(out / "cam_mass_frames.csv", "w", newline="") as f:
+        with atomic_file(out / "cam_mass_frames.csv") as tmp, open(tmp, "w", newline="") as f:
             writer = csv.writer(f)
             writer.writerow(["encoder", "episode", "frame_index", "cam_mass", "uniform_floor"])
             writer.writerows([(a, b, c, f"{d:.5f}", f"{e:.5f}") for a, b, c, d, e in figures.mass_rows_csv])
         files["cam_mass_frames"] = "cam_mass_frames.csv"
-    (out / "metrics.md").write_text(metrics_table(result))
+    atomic_write_text(out / "metrics.md", metrics_table(result))
     files.update(metrics="metrics.json", table="metrics.md")
     result["files"] = files
 
@@ -451,7 +451,7 @@ def _write_tsne(out: Path, frames: AnalysisFrames, result: dict, tsne_points: di
         f"t-SNE of per-frame embeddings, {len(frames)} frames of {frames.num_episodes} episodes",
         notes,
     )
-    with open(out / "tsne_points.csv", "w", newline="") as f:
+    with atomic_file(out / "tsne_points.csv") as tmp, open(tmp, "w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(["encoder", "episode", "frame_index", "after_state_change", "x", "y"])
         for label, xy in tsne_points.items():

@@ -5,11 +5,14 @@ writer (`lerobot-tfd-synth`) and by tests that build small fixtures in the real 
 from __future__ import annotations
 
 import json
+from contextlib import ExitStack
 from pathlib import Path
 
 import numpy as np
 import torch
 from torchvision.io import encode_jpeg
+
+from lerobot_tfd.rundir import atomic_file, atomic_write_text
 
 ANNOTATION_VERSION = "v1"
 
@@ -52,7 +55,8 @@ def oscc_row(
 def scod_frame(
     frame_number: int, width: int, height: int, boxes: list[tuple[str, float, float, float, float]]
 ) -> dict:
-    """One `pre_frame` / `pnr_frame` / `post_frame` entry; boxes as (object_type, x, y, width, height) in pixels."""
+    """One `pre_frame` / `pnr_frame` / `post_frame` entry; boxes as (object_type, x, y, width, height) in
+    pixels."""
     return {
         "frame_number": int(frame_number),
         "clip_frame_number": int(frame_number),
@@ -98,9 +102,7 @@ def write_annotations(root: Path, kind: str, split: str, rows: list[dict], descr
         "split": split,
         "clips": rows,
     }
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(payload, indent=1))
-    tmp.replace(path)
+    atomic_write_text(path, json.dumps(payload, indent=1))
     return path
 
 
@@ -112,8 +114,9 @@ def write_jpeg(path: Path, frame: np.ndarray, quality: int = 95) -> None:
 
 
 class VideoWriter:
-    """MP4 writer (PyAV). `codec` libx264 (default, fast) or libvpx-vp9 (what Ego4D ships); every `gop` frames a
-    keyframe so that random access stays cheap."""
+    """MP4 writer (PyAV). `codec` libx264 (default, fast) or libvpx-vp9 (what Ego4D ships); every `gop` frames
+    a keyframe so that random access stays cheap. The video is written beside `path` and appears there whole
+    at `close()` (`rundir.atomic_file`), never as a truncated file."""
 
     def __init__(
         self,
@@ -125,27 +128,28 @@ class VideoWriter:
         gop: int = 12,
         crf: int = 18,
     ) -> None:
-        import av
+        import av  # PyAV, an optional library here (LeRobot's `av-dep` extra): only writing videos needs it
 
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
-        self._tmp = path.with_name(path.name + ".part")
-        self._container = av.open(str(self._tmp), mode="w", format="mp4")
+        self._finish = ExitStack()  # closing it moves the finished video into place
+        tmp = self._finish.enter_context(atomic_file(path))
+        self._container = av.open(str(tmp), mode="w", format="mp4")
         self._stream = self._container.add_stream(codec, rate=round(fps))
         self._stream.width, self._stream.height = width, height
         self._stream.pix_fmt = "yuv420p"
         self._stream.gop_size = gop
         self._stream.options = {"crf": str(crf)} if codec == "libx264" else {"crf": str(crf + 12), "b": "0"}
         self.frames = 0
+        self._video_frame = av.VideoFrame
 
     def write(self, frame: np.ndarray) -> None:
-        import av
-
-        packet = self._stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24"))
+        image = self._video_frame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")
+        packet = self._stream.encode(image)
         self._container.mux(packet)
         self.frames += 1
 
     def close(self) -> None:
         self._container.mux(self._stream.encode())
         self._container.close()
-        self._tmp.replace(self.path)
+        self._finish.close()

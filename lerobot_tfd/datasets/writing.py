@@ -1,21 +1,20 @@
 """Writing LeRobotDatasets so that an interrupted run never leaves something that looks complete.
 
-A dataset is written into a temporary folder next to its final place (`lerobot_tfd.rundir.atomic_dir`) and moved
-to `<root>` only once every episode is saved; a marker file in it says which command is writing it. An
+A dataset is written into a temporary folder next to its final place (`lerobot_tfd.rundir.atomic_dir`) and
+moved to `<root>` only once every episode is saved; a marker file in it says which command is writing it. An
 earlier output stays as it was until the new one is complete; a stale temporary folder of an interrupted run
 is removed by the next run.
 """
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from lerobot_tfd.rundir import atomic_dir, unfinished
+from lerobot_tfd.rundir import atomic_dir, atomic_write_json, unfinished
 
 MARKER = "WRITING_IN_PROGRESS.json"
 
@@ -42,7 +41,7 @@ def atomic_dataset_dir(
 def mark_in_progress(path: Path, command: str) -> None:
     """Write the marker that flags `path` as unfinished (removed when `atomic_dataset_dir` completes)."""
     path.mkdir(parents=True, exist_ok=True)
-    (path / MARKER).write_text(json.dumps({"command": command, "started": time.time(), "pid": os.getpid()}))
+    atomic_write_json(path / MARKER, {"command": command, "started": time.time(), "pid": os.getpid()})
 
 
 def check_complete(root: str | Path) -> Path:
