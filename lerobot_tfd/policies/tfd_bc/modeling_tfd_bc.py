@@ -1,7 +1,6 @@
 """`tfd_bc`: behaviour cloning over a frozen visual encoder, R3M's downstream protocol, as a LeRobot policy.
 
-    image(s) --TFDEncoder--> (B, D) per camera --concat--> [e_1 .. e_K, proprio] --BatchNorm1d--> MLP
-             --> actions
+    image_k --TFDEncoder--> e_k (B, D) --concat--> [e_1 .. e_K, proprio] --BatchNorm1d--> MLP --> actions
 
 After Nair et al. 2022 (R3M, `evaluation/r3meval/utils/fc_network.py`), which the TFD paper (Huo et al. 2023)
 follows downstream. Departures: actions are normalised (MEAN_STD) by LeRobot's processor, and a chunk of
@@ -38,8 +37,7 @@ _ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "gelu": nn.GELU}
 
 
 class BCHead(nn.Module):
-    """R3M's FCNetwork: BatchNorm1d over the input, Linear -> activation per hidden layer, a small last
-    layer."""
+    """R3M's FCNetwork: BatchNorm1d over the input, Linear -> act per hidden layer, a small last layer."""
 
     def __init__(
         self,
@@ -203,8 +201,7 @@ class TFDBCPolicy(HashCheckedSaving, PreTrainedPolicy):
         return self._action_queue.popleft()
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
-        """MSE to the demonstrated actions, masked by `action_is_pad`; `reduction="none"` gives (B,)
-        losses."""
+        """MSE to the demonstrated actions, masked by `action_is_pad`; `reduction="none"`: (B,) losses."""
         if reduction not in ("mean", "none"):
             raise ValueError(f"`reduction` must be 'mean' or 'none', got {reduction!r}")
         pred = self.predict_action_chunk(batch)  # (B, chunk, A)
