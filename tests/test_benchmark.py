@@ -1,4 +1,5 @@
-"""The R3M-protocol runner end to end on a tiny budget: table, curves, JSON, and resuming an interrupted run."""
+"""The R3M-protocol runner end to end on a tiny budget: table, curves, JSON, and resuming an interrupted
+run."""
 
 from __future__ import annotations
 
@@ -24,6 +25,7 @@ def tiny(tmp_path: Path, **kw) -> BenchmarkConfig:
     args = dict(
         encoders=["r3m-resnet18", str(enc)],
         labels=["base", "tfd"],
+        encoder_weights={"r3m-resnet18": "random"},
         tasks=["drawer-open-v3"],
         views=["top"],
         seeds=[0],
@@ -47,10 +49,8 @@ def _weights(run_dir: Path) -> dict:
 
 
 def test_runner_writes_table_curves_and_json_and_resumes_exactly(tmp_path, monkeypatch):
-    import lerobot.scripts.lerobot_eval as lerobot_eval
-
     monkeypatch.setattr(bench, "EVAL_CHUNK", 1)  # one episode per saved chunk
-    real_eval = lerobot_eval.eval_policy_all
+    real_eval = bench.eval_policy_all
     calls = {"n": 0, "kill_at": 5, "seeds": []}
 
     def interrupted(*args, **kwargs):
@@ -60,20 +60,20 @@ def test_runner_writes_table_curves_and_json_and_resumes_exactly(tmp_path, monke
             raise KeyboardInterrupt("simulated kill")
         return real_eval(*args, **kwargs)
 
-    monkeypatch.setattr(lerobot_eval, "eval_policy_all", interrupted)
+    monkeypatch.setattr(bench, "eval_policy_all", interrupted)
     cfg = dict(eval=EvalBudget(n_episodes=1, final_n_episodes=3))
     # evaluations: base step 2 (1 call), step 4 (3 calls); tfd step 2 = call 5: killed after the first stretch
     with pytest.raises(KeyboardInterrupt):
         run_benchmark(tiny(tmp_path, **cfg))
     first_run = tmp_path / "bench" / "runs" / "base" / "drawer-open-v3" / "top" / "seed0"
     assert json.loads((first_run / "state.json").read_text())["done"]
-    monkeypatch.setattr(lerobot_eval, "eval_policy_all", real_eval)
+    monkeypatch.setattr(bench, "eval_policy_all", real_eval)
     with pytest.raises(FileExistsError, match="--resume=true"):
         run_benchmark(tiny(tmp_path, **cfg))
     with pytest.raises(ValueError, match="steps: saved 4, now 6"):
         run_benchmark(tiny(tmp_path, steps=6, resume=True, **cfg))
     # resumed, and killed again in the middle of tfd's final evaluation (its second episode)
-    monkeypatch.setattr(lerobot_eval, "eval_policy_all", interrupted)
+    monkeypatch.setattr(bench, "eval_policy_all", interrupted)
     calls.update(n=0, kill_at=3, seeds=[])
     with pytest.raises(KeyboardInterrupt):
         run_benchmark(tiny(tmp_path, resume=True, **cfg))
@@ -112,8 +112,8 @@ def test_runner_writes_table_curves_and_json_and_resumes_exactly(tmp_path, monke
     assert set(saved["paired"]["tfd"]) == {"drawer-open-v3", "all", "power"}
     # one training seed: the between-seed variance is not measurable, taken as 0, so one seed can suffice
     assert saved["paired"]["tfd"]["power"]["fewest_seeds"] == 1
-    # demos recorded once, shared by both encoders; the saved encoder's embeddings made once (lerobot-tfd-embed),
-    # the random-init base trained from the images
+    # demos recorded once, shared by both encoders; the saved encoder's embeddings made once
+    # (lerobot-tfd-embed), the random-init base trained from the images
     kept = sorted(p.name for p in (tmp_path / "demos").iterdir())
     assert len(kept) == 2 and kept[1].startswith(kept[0] + "_emb_"), kept
 
@@ -136,9 +136,9 @@ def test_policies_on_the_same_seeds_see_the_same_start_states(tmp_path, monkeypa
     current = {}
     cfg = tiny(tmp_path, eval=EvalBudget(n_episodes=2, batch_size=2), steps=1, eval_every=1)
     env_cfg, envs = bench.make_eval_envs(cfg, "drawer-open-v3", "top")
-    for encoder, label in zip(cfg.encoders, cfg.labels, strict=True):
-        current["label"] = label
-        run = bench.build_or_resume(cfg, encoder, _dataset(cfg), env_cfg, "cpu", tmp_path / label)
+    for arm in cfg.arms():
+        current["label"] = arm.label
+        run = bench.build_or_resume(cfg, arm, _dataset(cfg), env_cfg, "cpu", tmp_path / arm.label)
         info = bench.evaluate(cfg, run, envs, 2, cfg.eval_seed)
         seeds, successes = bench.episode_outcomes(info, cfg.eval_seed, 2)  # LeRobot 0.6.1 reports no seeds
         assert seeds == [100_000, 100_001] and len(successes) == 2
@@ -175,13 +175,21 @@ def _dataset(cfg: BenchmarkConfig):
 
 
 def test_in_memory_frames_batch_as_the_dataloader_does(tmp_path):
-    """The image-free fast path yields, batch for batch, what LeRobot's DataLoader yields with the same seed."""
+    """The image-free fast path yields, batch for batch, what LeRobot's DataLoader yields with the same
+    seed."""
     from lerobot_tfd.datasets.embed import EmbedConfig, embed_dataset
 
     cfg = tiny(tmp_path)
     repo_id, root = bench.demo_dataset(cfg, "drawer-open-v3", "top")
-    emb = embed_dataset(EmbedConfig(repo_id=repo_id, root=str(root), encoder=str(tmp_path / "tfd_run"),
-                                    out_root=str(tmp_path / "emb"), out_repo_id="local/emb", num_workers=0))  # fmt: skip
+    embed = EmbedConfig(
+        repo_id=repo_id,
+        root=str(root),
+        encoder=str(tmp_path / "tfd_run"),
+        out_root=str(tmp_path / "emb"),
+        out_repo_id="local/emb",
+        num_workers=0,
+    )
+    emb = embed_dataset(embed)
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     ds = LeRobotDataset("local/emb", root=emb, delta_timestamps={"action": [0.0]})
@@ -231,10 +239,48 @@ def test_bad_benchmark_configs():
         BenchmarkConfig(suite="libero")
 
 
+def test_a_weightless_backbone_needs_its_encoder_weights(tmp_path):
+    """A backbone with no weights installed is refused unless `encoder_weights` names an original checkpoint
+    or `random` for it (under its name or its label); entries must name an encoder and a file."""
+    with pytest.raises(ValueError, match=r"'r3m-resnet18' has no pretrained weights .*--encoder_weights="):
+        BenchmarkConfig(encoders=["r3m-resnet18"])
+    random = BenchmarkConfig(encoders=["r3m-resnet18"], labels=["base"], encoder_weights={"base": "random"})
+    (arm,) = random.arms()
+    assert arm == bench.Arm("r3m-resnet18", "base", "random") and not bench._fixed_weights(arm)
+    checkpoint = tmp_path / "model.pt"
+    checkpoint.write_bytes(b"")
+    two = BenchmarkConfig(
+        encoders=["r3m-resnet18", "r3m-resnet18"],
+        labels=["r3m", "random"],
+        encoder_weights={"r3m-resnet18": str(checkpoint), "random": "random"},
+    )
+    assert [a.weights for a in two.arms()] == [str(checkpoint), "random"]  # the label's entry wins
+    assert [bench._fixed_weights(a) for a in two.arms()] == [True, False]
+    assert bench.BenchmarkConfig().arms()[0].encoder == "imagenet-efficientnet-lite0"  # weights installed
+    with pytest.raises(ValueError, match=r"`encoder_weights` names 'r3m', which is none of the `encoders`"):
+        BenchmarkConfig(encoder_weights={"r3m": "random"})
+    with pytest.raises(ValueError, match=r"`encoder_weights` of 'r3m-resnet18': .*missing.pt is no file"):
+        BenchmarkConfig(
+            encoders=["r3m-resnet18"], encoder_weights={"r3m-resnet18": str(tmp_path / "missing.pt")}
+        )
+    saved_encoder = tmp_path / "enc"
+    TFDEncoder.from_backbone("r3m-resnet18", image_size=32).save_pretrained(saved_encoder)
+    with pytest.raises(ValueError, match=r"imports weights into a backbone, but '.*enc' is no backbone name"):
+        BenchmarkConfig(encoders=[str(saved_encoder)], encoder_weights={str(saved_encoder): "random"})
+
+
 def test_table_so_far_reads_only_groups_every_encoder_finished(tmp_path):
     """`--table_only`: a running benchmark's table from its finished runs, pairing only complete groups."""
-    cfg = BenchmarkConfig(encoders=["a", "b"], labels=["a", "b"], tasks=["drawer-open-v3"], views=["left"],
-                          seeds=[0, 1], steps=2, eval_every=1, output_dir=str(tmp_path / "bench"))  # fmt: skip
+    cfg = BenchmarkConfig(
+        encoders=["a", "b"],
+        labels=["a", "b"],
+        tasks=["drawer-open-v3"],
+        views=["left"],
+        seeds=[0, 1],
+        steps=2,
+        eval_every=1,
+        output_dir=str(tmp_path / "bench"),
+    )
     out = tmp_path / "bench"
     out.mkdir()
     (out / "benchmark_config.json").write_text(json.dumps(dataclasses.asdict(cfg)))
@@ -243,13 +289,13 @@ def test_table_so_far_reads_only_groups_every_encoder_finished(tmp_path):
     for (label, seed), ok in outcomes.items():
         d = out / "runs" / label / "drawer-open-v3" / "left" / f"seed{seed}"
         d.mkdir(parents=True)
-        evals = [{"step": 1, "success": 0.0}, {"step": 2, "success": 10.0 * sum(ok), "seeds": seeds,
-                                                "successes": [bool(x) for x in ok]}]  # fmt: skip
+        final = {"step": 2, "success": 10.0 * sum(ok), "seeds": seeds, "successes": [bool(x) for x in ok]}
+        evals = [{"step": 1, "success": 0.0}, final]
         (d / "state.json").write_text(json.dumps({"done": True, "evals": evals}))
     (out / "runs" / "b" / "drawer-open-v3" / "left" / "seed1").mkdir(parents=True)  # started, not done
 
-    results = run_benchmark(BenchmarkConfig(**{**dataclasses.asdict(cfg), "table_only": True,
-                                               "eval": EvalBudget()}))  # fmt: skip
+    saved = dataclasses.asdict(cfg)
+    results = run_benchmark(BenchmarkConfig(**{**saved, "table_only": True, "eval": EvalBudget()}))
     assert results["missing"] == ["drawer-open-v3 left seed 1"]
     assert {(r["label"], r["seed"]) for r in results["runs"]} == {("a", 0), ("b", 0)}
     c = results["paired"]["b"]["all"]
@@ -260,5 +306,4 @@ def test_table_so_far_reads_only_groups_every_encoder_finished(tmp_path):
     assert not (out / "results.md").exists()  # the final table is the runner's alone
 
     with pytest.raises(ValueError, match="steps"):  # another protocol's directory is refused
-        run_benchmark(BenchmarkConfig(**{**dataclasses.asdict(cfg), "table_only": True,
-                                         "eval": EvalBudget(), "steps": 3}))  # fmt: skip
+        run_benchmark(BenchmarkConfig(**{**saved, "table_only": True, "eval": EvalBudget(), "steps": 3}))
