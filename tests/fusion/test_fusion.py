@@ -61,7 +61,7 @@ def make_batch(n: int = 4, scod_boxes=None, oscc=(1, 0, 1, 0), masks=None) -> di
     }
 
 
-# ------------------------------------------------------------------------------------------------- matcher
+# ---------------------------------------------------------------------------------------------------- matcher
 def _brute_force(cost: torch.Tensor) -> float:
     q, n = cost.shape
     return min(sum(cost[p[j], j] for j in range(n)) for p in itertools.permutations(range(q), n))
@@ -102,7 +102,7 @@ def test_matcher_equals_brute_force(seed):
         HungarianMatcher(0, 0, 0)
 
 
-# ------------------------------------------------------------------------------------------------- losses by hand
+# --------------------------------------------------------------------------------------------- losses by hand
 def test_oscc_and_pnr_losses_by_hand():
     crit = TFDCriterion(tiny_config(tasks="time"))
     out = {
@@ -212,7 +212,7 @@ def test_masks_exclude_unlabelled_tasks():
         crit(out, make_batch(masks={"oscc": [False] * 4, "pnr": [False] * 4, "scod": [False] * 4}))
 
 
-# ------------------------------------------------------------------------------------------------- decoder & model
+# -------------------------------------------------------------------------------------------- decoder & model
 def test_decoder_structure_and_task_subsets():
     full = TaskFusionDecoder(tiny_config())
     assert full.num_tokens == 10 and full.query_embed.shape == (10, 32)
@@ -274,7 +274,8 @@ def test_bad_clips_are_named():
 )
 def test_tiny_model_overfits_one_batch(backbone, freeze):
     """All three losses fall by more than 90 %. The ViT and TimeSformer runs freeze the encoder (the decoder
-    and adapters still have to fit) to keep the CPU time of the suite reasonable; ResNet-18 trains end to end."""
+    and adapters still have to fit) to keep the CPU time of the suite reasonable; ResNet-18 trains end to
+    end."""
     torch.manual_seed(0)
     enc = TFDEncoder.from_backbone(backbone, image_size=32, num_frames=T)
     if freeze:
@@ -300,7 +301,7 @@ def test_tiny_model_overfits_one_batch(backbone, freeze):
         assert model(batch["frames"], batch["keyframe"])["oscc_logits"].argmax(-1).tolist() == [1, 0, 1, 0]
 
 
-# ------------------------------------------------------------------------------------------------- criterion API
+# ---------------------------------------------------------------------------------------------- criterion API
 def _outputs(n: int = 4, seed: int = 0) -> dict[str, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
     return {
@@ -358,7 +359,7 @@ def test_annotated_frames_without_boxes_give_zero_box_terms_and_gradients():
     assert out["scod_logits"].grad.abs().sum() > 0
 
 
-# ------------------------------------------------------------------------------------------------- aux loss
+# --------------------------------------------------------------------------------------------------- aux loss
 def test_aux_loss_adds_per_layer_scod_terms_with_gradients():
     torch.manual_seed(0)
     cfg = tiny_config(num_layers=3, aux_loss=True)
@@ -416,7 +417,7 @@ def test_aux_loss_off_changes_nothing():
     }
 
 
-# ------------------------------------------------------------------------------------------------- options
+# ---------------------------------------------------------------------------------------------------- options
 def test_pre_norm_decoder_trains_and_differs_from_post_norm():
     h_t, h_s = torch.randn(2, T, 32), torch.randn(2, 16, 32)
     outs = {}
