@@ -43,6 +43,8 @@ from typing import ClassVar
 from timm.layers import resample_abs_pos_embed
 from torch import Tensor, nn
 
+from lerobot_tfd.errors import UserInputError
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
@@ -94,7 +96,7 @@ class BackboneSpec:
         return max(1, round(self.resize_size * scale)), max(1, round(self.crop_size * scale))
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UserInputError):
     """A checkpoint file that cannot be imported, with the file and the reason in the message (raised by
     `checkpoints.py` and by a family's `adapt_checkpoint`)."""
 

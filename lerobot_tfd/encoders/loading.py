@@ -7,6 +7,7 @@ from pathlib import Path
 
 from lerobot_tfd.encoders.registry import BACKBONES, get_backbone_spec, get_family
 from lerobot_tfd.encoders.tfd_encoder import RANDOM_WEIGHTS, TFDEncoder
+from lerobot_tfd.errors import UserInputError
 
 _HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
 
@@ -20,7 +21,7 @@ def encoder_directory(path: Path) -> Path | None:
     return None
 
 
-class MissingWeightsError(ValueError):
+class MissingWeightsError(UserInputError):
     """A backbone name given where trained weights are needed, with none given and none installed: the encoder
     would be a randomly initialised network. The message names the backbone and the option to pass."""
 
@@ -67,7 +68,7 @@ def load_encoder(
             )
         return TFDEncoder.from_backbone(spec, weights=weights, image_size=image_size)
     if weights is not None:
-        raise ValueError(
+        raise UserInputError(
             f"`encoder_weights` ({weights}) imports an original checkpoint into a backbone; `encoder` must "
             f"then be a backbone name ({', '.join(BACKBONES)}), not {spec!r}"
         )
@@ -75,7 +76,7 @@ def load_encoder(
     if path.is_dir():
         directory = encoder_directory(path)
         if directory is None:
-            raise ValueError(
+            raise UserInputError(
                 f"`encoder` directory {path} holds no saved TFDEncoder (config.json + model.safetensors, at "
                 "its top or in encoder/)"
             )
@@ -83,12 +84,12 @@ def load_encoder(
     elif _HUB_ID.match(spec) and not path.exists():
         encoder = TFDEncoder.from_pretrained(spec)
     else:
-        raise ValueError(
+        raise UserInputError(
             f"`encoder` {spec!r} is neither a backbone name ({', '.join(BACKBONES)}), nor an existing "
             "directory, nor a Hub repo id (namespace/name)"
         )
     if image_size is not None and image_size != encoder.image_size:
-        raise ValueError(
+        raise UserInputError(
             f"`encoder` {spec!r} was saved at image_size={encoder.image_size}; it cannot run at {image_size} "
             "(leave the image size unset)"
         )

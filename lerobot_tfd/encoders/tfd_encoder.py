@@ -40,6 +40,7 @@ from lerobot_tfd.encoders.card import render_encoder_card
 from lerobot_tfd.encoders.checkpoints import ImportReport, load_original_checkpoint
 from lerobot_tfd.encoders.preprocess import ImagePreprocessor
 from lerobot_tfd.encoders.registry import BACKBONES, build_backbone, get_backbone_spec, get_family
+from lerobot_tfd.errors import UserInputError
 from lerobot_tfd.integrity import HASH_KEY, check_hash, load_safetensors, read_json, sha256_file
 
 __all__ = ["CONFIG_FORMAT", "RANDOM_WEIGHTS", "TFDEncoder", "build_backbone"]
@@ -295,12 +296,12 @@ class TFDEncoder(
         weights_path = _resolve_file(name, constants.SAFETENSORS_SINGLE_FILE, hub)
         config = read_json(config_path, "TFDEncoder config")
         if "backbone" not in config:
-            raise ValueError(f"{config_path}: names no `backbone`; is this a TFDEncoder?")
+            raise UserInputError(f"{config_path}: names no `backbone`; is this a TFDEncoder?")
         args = {k: config[k] for k in inspect.signature(cls.__init__).parameters if k in config}
         try:
             model = cls(**args)
         except (TypeError, ValueError) as e:
-            raise ValueError(f"{config_path}: {e}") from e
+            raise UserInputError(f"{config_path}: {e}") from e
         _check_weights_fit(model, weights_path, config_path, strict)  # before the hash: says more
         check_hash(weights_path, config.get(HASH_KEY), f"its {config_path}")
         result = model.load_state_dict(load_safetensors(weights_path, map_location), strict=False)
@@ -335,7 +336,7 @@ def _check_weights_fit(model: TFDEncoder, weights_path: Path, config_path: Path,
     undo = "Restore the config.json saved with these weights, or save the encoder again"
     others = [n for n in BACKBONES if n != name and _encoder_shapes(n, size, frames) == have]
     if others:
-        raise ValueError(
+        raise UserInputError(
             f"{config_path} says {name}, the weights are {' or '.join(others)}: {weights_path} holds the "
             f"tensors of backbone {others[0]!r}. {undo}"
         )
@@ -344,14 +345,14 @@ def _check_weights_fit(model: TFDEncoder, weights_path: Path, config_path: Path,
             fields, differ = fit
             said = ", ".join(f"{f}={getattr(model, f)}" for f in fields) if other == name else name
             what = " and ".join(_SIZE_WORDS[f] for f in fields)
-            raise ValueError(
+            raise UserInputError(
                 f"{config_path} says {said}, the weights are {other} of another {what} ({differ}). {undo}"
             )
     missing, unexpected = sorted(want.keys() - have.keys()), sorted(have.keys() - want.keys())
     reshaped = sorted(k for k in have.keys() & want.keys() if have[k] != want[k])
     if reshaped or strict:
         shapes = ", ".join(f"{k}: {have[k]} in the file, {want[k]} here" for k in reshaped[:5])
-        raise ValueError(
+        raise UserInputError(
             f"{weights_path}: the weights do not fit the {name} encoder {config_path} describes (image_size="
             f"{size}, num_frames={frames}) -- other shapes: {len(reshaped)} [{shapes}], missing: "
             f"{len(missing)} {missing[:8]}, unexpected: {len(unexpected)} {unexpected[:8]}"
