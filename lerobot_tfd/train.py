@@ -35,7 +35,7 @@ from tqdm import tqdm
 from lerobot_tfd.cli import run_cli
 from lerobot_tfd.data.fho_dataset import EmptySplitError, FHODataset, fho_collate
 from lerobot_tfd.data.metrics import FHOMetrics
-from lerobot_tfd.encoders import load_encoder
+from lerobot_tfd.encoders import check_weights_given, load_encoder
 from lerobot_tfd.fusion import FusionConfig, TFDCriterion, TFDModel
 from lerobot_tfd.rundir import atomic_dir, atomic_write_json, check_same_settings, clean_stale_in
 from lerobot_tfd.train_checkpoints import (
@@ -90,8 +90,11 @@ class TrainConfig:
     """`lerobot-tfd-train` options (LeRobot's names where LeRobot has one).
 
     Args:
-        encoder: backbone name, saved TFDEncoder directory or Hub id.
-        encoder_weights: original R3M / MVP / EgoVLP checkpoint to import into the backbone.
+        encoder: backbone name, saved TFDEncoder directory or Hub id (default: the ImageNet
+            EfficientNet-Lite0, whose weights install with the package).
+        encoder_weights: original R3M / MVP / EgoVLP checkpoint to import into the backbone; `random` for a
+            randomly initialised one. A backbone with no installed weights needs one of the two (refused
+            otherwise: TFD on a random network is rarely what was meant).
         decoder: Task Fusion Decoder settings (`--decoder.num_layers=...`): `decoder.tasks` is the task set
             (`all`, `time` = OSCC + PNR, `spatial` = SCOD; the paper's ablations) and `decoder.num_frames`
             is T.
@@ -110,7 +113,7 @@ class TrainConfig:
         push_to_hub, repo_id, private: publish the fine-tuned encoder.
     """
 
-    encoder: str = "r3m-resnet18"
+    encoder: str = "imagenet-efficientnet-lite0"
     encoder_weights: str | None = None
     decoder: FusionConfig = field(default_factory=FusionConfig)
     data: DataConfig = field(default_factory=DataConfig)
@@ -139,6 +142,7 @@ class TrainConfig:
     wandb: WandbConfig = field(default_factory=WandbConfig)
 
     def __post_init__(self) -> None:
+        check_weights_given(self.encoder, self.encoder_weights)
         if self.steps < 1 or self.batch_size < 1 or self.grad_accum_steps < 1:
             raise ValueError(
                 f"`steps`, `batch_size`, `grad_accum_steps` must be >= 1 (got {self.steps}, "
@@ -317,7 +321,9 @@ def build_trainable(cfg: TrainConfig, accelerator: Accelerator | None = None) ->
 
     With several processes the criterion normalises the box losses by the boxes of all processes (DETR),
     summed through `accelerator`."""
-    encoder = load_encoder(cfg.encoder, weights=cfg.encoder_weights, image_size=cfg.data.image_size)
+    encoder = load_encoder(
+        cfg.encoder, weights=cfg.encoder_weights, image_size=cfg.data.image_size, require_weights=True
+    )
     if cfg.freeze_encoder:
         encoder.requires_grad_(False)
     model = TFDModel(encoder, cfg.decoder)

@@ -15,6 +15,7 @@ from safetensors.torch import load_file
 
 from lerobot_tfd import TFDEncoder, train_checkpoints
 from lerobot_tfd import train as train_mod
+from lerobot_tfd.encoders import MissingWeightsError
 from lerobot_tfd.fusion import FusionConfig
 from lerobot_tfd.train import DataConfig, NonFiniteLossError, TrainConfig, run
 from lerobot_tfd.train_progress import EpochSampler
@@ -44,6 +45,7 @@ def tiny_cfg(root: Path, out: Path, tasks: str = "all", **kw) -> TrainConfig:
     )
     args = dict(
         encoder="r3m-resnet18",
+        encoder_weights="random",
         decoder=decoder,
         data=DataConfig(root=str(root), image_size=32, num_workers=0),
         steps=6,
@@ -158,6 +160,13 @@ def test_refusals(fho_root, tmp_path):
         run(tiny_cfg(tmp_path, tmp_path / "nodata"))
     with pytest.raises(ValueError, match=r"`push_to_hub=true` needs `--repo_id"):
         tiny_cfg(fho_root, tmp_path / "x", push_to_hub=True)
+    # a backbone with no weights is fine-tuned only when a random start is asked for by name
+    with pytest.raises(
+        MissingWeightsError, match=r"'r3m-resnet18' has no pretrained weights.*--encoder_weights"
+    ):
+        tiny_cfg(fho_root, tmp_path / "x", encoder_weights=None)
+    assert not (tmp_path / "x").exists()
+    assert TrainConfig().encoder == "imagenet-efficientnet-lite0"  # the default has its weights installed
 
 
 def _torchrun(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
@@ -178,6 +187,7 @@ def test_two_cpu_processes_keep_identical_weights(fho_root, tmp_path):
     result = _torchrun(
         [
             "--encoder=r3m-resnet18",
+            "--encoder_weights=random",
             f"--data.root={fho_root}",
             "--data.image_size=32",
             "--data.num_workers=0",
@@ -447,7 +457,15 @@ def test_killed_with_sigkill_after_the_first_epoch_resumes_exactly(fho_root, tmp
             "--data.val_split=null",
         ]
         steps = ["--steps=13", "--batch_size=2", "--save_freq=1", "--log_freq=13", "--lr=1e-3", "--seed=7"]
-        return [exe, "--encoder=r3m-resnet18", *data, *TINY, *steps, f"--output_dir={out}"]
+        return [
+            exe,
+            "--encoder=r3m-resnet18",
+            "--encoder_weights=random",
+            *data,
+            *TINY,
+            *steps,
+            f"--output_dir={out}",
+        ]
 
     straight = subprocess.run(
         args(tmp_path / "straight"), env=env, capture_output=True, text=True, timeout=600

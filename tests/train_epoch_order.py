@@ -29,6 +29,7 @@ def main(root: str, out: str) -> None:
     decoder = FusionConfig(num_frames=4, d_model=32, num_heads=4, num_layers=1, dim_feedforward=64)
     cfg = train.TrainConfig(
         encoder="r3m-resnet18",
+        encoder_weights="random",
         decoder=decoder,
         data=train.DataConfig(root=root, image_size=32, num_workers=0, val_split=None),
         steps=7,  # 10 clips, batch 2, 2 processes: 2 steps an epoch (the 5th batch dropped) -> epochs 0..3

@@ -7,6 +7,7 @@ from lerobot_tfd.encoders.checkpoints import CheckpointError, ImportReport, load
 from lerobot_tfd.encoders.efficientnet import EfficientNetLite, imagenet_classifier
 from lerobot_tfd.encoders.loading import (
     MissingWeightsError,
+    check_weights_given,
     encoder_directory,
     has_installed_weights,
     load_encoder,
@@ -41,6 +42,7 @@ __all__ = [
     "TFDEncoder",
     "available_backbones",
     "build_backbone",
+    "check_weights_given",
     "encoder_directory",
     "get_backbone_spec",
     "get_family",

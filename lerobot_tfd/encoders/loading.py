@@ -36,6 +36,20 @@ def has_installed_weights(name: str) -> bool:
         return True
 
 
+def check_weights_given(spec: str, weights: str | None, option: str = "encoder_weights") -> None:
+    """Refuse (`MissingWeightsError`, naming `--<option>`) a backbone name that would be randomly initialised:
+    no `weights` given and none installed with the package. Saved encoders, Hub ids and `weights="random"`
+    pass; so does any spec that is not a backbone name."""
+    if spec not in BACKBONES or weights is not None or has_installed_weights(spec):
+        return
+    raise MissingWeightsError(
+        f"backbone {spec!r} has no pretrained weights installed and `{option}` names none: the encoder would "
+        f"be a randomly initialised network. Pass `--{option}=<its original checkpoint>` (e.g. R3M's model.pt), "
+        f"`--{option}={RANDOM_WEIGHTS}` if a random encoder is what you want, or an encoder with weights: a "
+        "pretrained backbone (imagenet-efficientnet-lite0), a saved TFDEncoder directory or a Hub id"
+    )
+
+
 def load_encoder(
     spec: str,
     weights: str | None = None,
@@ -58,14 +72,8 @@ def load_encoder(
     `weights_option` is how the error names the option (`--policy.encoder_weights`, ...).
     """
     if spec in BACKBONES:
-        if require_weights and weights is None and not has_installed_weights(spec):
-            raise MissingWeightsError(
-                f"backbone {spec!r} has no pretrained weights installed and `{weights_option}` names none: "
-                f"the encoder would be a randomly initialised network. Pass `--{weights_option}=<its "
-                f"original checkpoint>` (e.g. R3M's model.pt), `--{weights_option}={RANDOM_WEIGHTS}` if a "
-                "random encoder is what you want, or an encoder with weights: a pretrained backbone "
-                "(imagenet-efficientnet-lite0), a saved TFDEncoder directory or a Hub id"
-            )
+        if require_weights:
+            check_weights_given(spec, weights, weights_option)
         return TFDEncoder.from_backbone(spec, weights=weights, image_size=image_size)
     if weights is not None:
         raise UserInputError(

@@ -207,6 +207,7 @@ def test_the_trainer_trains_on_it(sim_root, tmp_path):
     decoder = FusionConfig(num_frames=4, d_model=32, num_heads=4, num_layers=1, dim_feedforward=64)
     cfg = TrainConfig(
         encoder="r3m-resnet18",
+        encoder_weights="random",
         decoder=decoder,
         steps=2,
         batch_size=2,
