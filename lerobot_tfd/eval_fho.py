@@ -20,6 +20,7 @@ from torch.utils.data import DataLoader
 
 from lerobot_tfd.cli import run_cli
 from lerobot_tfd.data.fho_dataset import FHODataset, fho_collate
+from lerobot_tfd.data.frames import check_source
 from lerobot_tfd.data.metrics import FHOMetrics
 from lerobot_tfd.fusion import TFDModel
 from lerobot_tfd.rundir import atomic_write_json
@@ -47,6 +48,18 @@ class EvalFHOConfig:
     num_workers: int = 2
     max_batches: int | None = None
     output: str | None = None
+
+    def __post_init__(self) -> None:
+        check_source(self.source)
+        if (
+            self.batch_size < 1
+            or self.num_workers < 0
+            or (self.max_batches is not None and self.max_batches < 1)
+        ):
+            raise ValueError(
+                f"`batch_size` and `max_batches` must be >= 1 and `num_workers` >= 0, got {self.batch_size=}, "
+                f"{self.max_batches=}, {self.num_workers=}"
+            )
 
 
 def load_run(run: str | Path) -> tuple[TFDModel, dict[str, Any], Path]:

@@ -35,7 +35,7 @@ from lerobot_tfd.analysis.sources import (
     spread,
 )
 from lerobot_tfd.cli import run_cli
-from lerobot_tfd.rundir import atomic_file, atomic_write_json, atomic_write_text
+from lerobot_tfd.rundir import atomic_file, atomic_write_json, atomic_write_text, check_writable
 
 logger = logging.getLogger("lerobot_tfd.analysis")
 
@@ -270,6 +270,13 @@ def run_analysis(cfg: AnalyzeConfig) -> dict:
         raise FileExistsError(
             f"{out} already holds an analysis (metrics.json); pass --overwrite=true to replace it"
         )
+    check_writable(
+        out,
+        overwrite=cfg.overwrite,
+        what="analysis output",
+        hint="it holds no analysis (no metrics.json): choose another --output_dir, or pass --overwrite=true "
+        "to write the analysis among its files",
+    )
     out.mkdir(parents=True, exist_ok=True)
     device = torch.device(cfg.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     frames = _checked_frames(cfg)

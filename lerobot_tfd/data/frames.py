@@ -227,11 +227,19 @@ class JpegStore:
         return (self.root / "frames_jpeg").is_dir() or (self.root / "pre_pnr_post_frames").is_dir()
 
 
+FRAME_SOURCES = ("auto", "video", "jpeg")
+
+
+def check_source(source: str) -> None:
+    """Refuse a frame source other than `auto`, `video` or `jpeg` (a `ValueError` naming `source`)."""
+    if source not in FRAME_SOURCES:
+        raise ValueError(f"`source` must be 'auto', 'video' or 'jpeg', got {source!r}")
+
+
 def open_store(root: str | Path, source: str = "auto") -> VideoStore | JpegStore:
     """`source` = 'video', 'jpeg' or 'auto' (videos when the root has them, else JPEG folders)."""
     root = Path(root)
-    if source not in ("auto", "video", "jpeg"):
-        raise ValueError(f"`source` must be 'auto', 'video' or 'jpeg', got {source!r}")
+    check_source(source)
     video, jpeg = VideoStore(root) if source != "jpeg" else None, JpegStore(root)
     if source == "video" or (source == "auto" and video is not None and video.available()):
         return video
