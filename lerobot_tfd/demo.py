@@ -152,17 +152,12 @@ class DemoConfig:
 
         check_task(self.task)
         metaworld_camera(self.camera)
-        from lerobot_tfd.encoders import MissingWeightsError, get_backbone_spec, has_installed_weights
+        from lerobot_tfd.encoders import check_weights_given, get_backbone_spec
         from lerobot_tfd.encoders.tfd_encoder import RANDOM_WEIGHTS
 
         get_backbone_spec(self.base)  # a backbone name, or the list of them
-        if self.base_weights is None and not has_installed_weights(self.base):
-            raise MissingWeightsError(
-                f"`--base={self.base}` has no pretrained weights installed: the demo would fine-tune and "
-                "compare a randomly initialised network. Pass --base_weights=<checkpoint> (e.g. R3M's "
-                "model.pt for r3m-resnet18), --base_weights=random --embed=false to compare a random base on "
-                "purpose, or keep the default base (imagenet-efficientnet-lite0, pretrained)"
-            )
+        # the demo would fine-tune and compare a randomly initialised network: refused, naming --base_weights
+        check_weights_given(self.base, self.base_weights, option="base_weights")
         if self.base_weights == RANDOM_WEIGHTS and self.embed:
             raise ValueError(
                 "`--base_weights=random` with `--embed=true`: the embedding pass and the policy would each "

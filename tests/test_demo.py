@@ -172,9 +172,12 @@ def test_default_budget_evaluates_episodes_as_long_as_its_demonstrations(tmp_pat
 def test_a_base_without_weights_is_refused_at_config_time_and_random_is_passed_on(tmp_path):
     from lerobot_tfd.encoders import MissingWeightsError
 
-    with pytest.raises(MissingWeightsError, match=r"`--base=r3m-resnet18` has no pretrained weights") as err:
+    with pytest.raises(
+        MissingWeightsError, match=r"'r3m-resnet18' has no pretrained weights installed"
+    ) as err:
         DemoConfig(base="r3m-resnet18")
-    assert "--base_weights=<checkpoint>" in str(err.value) and "--base_weights=random" in str(err.value)
+    assert "`--base_weights=<its original checkpoint>`" in str(err.value)
+    assert "`--base_weights=random`" in str(err.value)
     with pytest.raises(ValueError, match=r"pass --embed=false"):  # each step would draw other random weights
         DemoConfig(base="r3m-resnet18", base_weights="random")
     cfg = DemoConfig(output_dir=str(tmp_path), base="r3m-resnet18", base_weights="random", embed=False)
