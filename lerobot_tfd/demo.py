@@ -152,6 +152,11 @@ class DemoConfig:
 
         check_task(self.task)
         metaworld_camera(self.camera)
+        if self.fho_root is not None and not Path(self.fho_root).expanduser().is_dir():
+            raise FileNotFoundError(
+                f"--fho_root {self.fho_root} is not a directory: give the root of Ego4D FHO (its annotations "
+                "and clips), or leave it unset to fine-tune on simulated clips"
+            )
         from lerobot_tfd.encoders import check_weights_given, get_backbone_spec
         from lerobot_tfd.encoders.tfd_encoder import RANDOM_WEIGHTS
 

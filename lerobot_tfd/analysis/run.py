@@ -35,6 +35,7 @@ from lerobot_tfd.analysis.sources import (
     spread,
 )
 from lerobot_tfd.cli import run_cli
+from lerobot_tfd.encoders import BACKBONES, load_encoder, locate_encoder
 from lerobot_tfd.rundir import atomic_file, atomic_write_json, atomic_write_text, check_writable
 
 logger = logging.getLogger("lerobot_tfd.analysis")
@@ -131,6 +132,8 @@ class AnalyzeConfig:
     def __post_init__(self) -> None:
         if not self.encoders:
             raise ValueError("`encoders` must name at least one encoder")
+        for spec in self.encoders:  # a missing path or a directory without an encoder, before any work
+            locate_encoder(spec)
         if self.labels is None:
             self.labels = [Path(e).name if Path(e).exists() else e for e in self.encoders]
         if len(self.labels) != len(self.encoders):
@@ -176,9 +179,6 @@ def load_frames(cfg: AnalyzeConfig) -> AnalysisFrames:
 
 
 def load_analysis_encoder(cfg: AnalyzeConfig, spec: str, label: str, device: torch.device) -> torch.nn.Module:
-    from lerobot_tfd.encoders.loading import load_encoder
-    from lerobot_tfd.encoders.registry import BACKBONES
-
     if spec in BACKBONES:
         torch.manual_seed(cfg.seed)  # a random-init backbone is the same on every run
         encoder = load_encoder(spec, cfg.encoder_weights.get(label), cfg.image_size)

@@ -11,6 +11,7 @@ from lerobot_tfd.encoders.loading import (
     encoder_directory,
     has_installed_weights,
     load_encoder,
+    locate_encoder,
 )
 from lerobot_tfd.encoders.registry import (
     BACKBONES,
@@ -49,5 +50,6 @@ __all__ = [
     "has_installed_weights",
     "imagenet_classifier",
     "load_encoder",
+    "locate_encoder",
     "load_original_checkpoint",
 ]

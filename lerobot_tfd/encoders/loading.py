@@ -50,6 +50,30 @@ def check_weights_given(spec: str, weights: str | None, option: str = "encoder_w
     )
 
 
+def locate_encoder(spec: str) -> str | Path:
+    """Where encoder `spec` comes from, checked without loading anything: the backbone name itself, the
+    directory of a saved TFDEncoder (`spec` or its `encoder/`), or a Hub repo id (str). A `UserInputError`
+    names a spec that is none of these -- a missing path, a directory without a saved encoder -- so a command
+    can refuse it before it does any work."""
+    if spec in BACKBONES:
+        return spec
+    path = Path(spec).expanduser()
+    if path.is_dir():
+        directory = encoder_directory(path)
+        if directory is None:
+            raise UserInputError(
+                f"`encoder` directory {path} holds no saved TFDEncoder (config.json + model.safetensors, at "
+                "its top or in encoder/)"
+            )
+        return directory
+    if _HUB_ID.match(spec) and not path.exists():
+        return spec
+    raise UserInputError(
+        f"`encoder` {spec!r} is neither a backbone name ({', '.join(BACKBONES)}), nor an existing "
+        "directory, nor a Hub repo id (namespace/name)"
+    )
+
+
 def load_encoder(
     spec: str,
     weights: str | None = None,
@@ -80,22 +104,7 @@ def load_encoder(
             f"`encoder_weights` ({weights}) imports an original checkpoint into a backbone; `encoder` must "
             f"then be a backbone name ({', '.join(BACKBONES)}), not {spec!r}"
         )
-    path = Path(spec).expanduser()
-    if path.is_dir():
-        directory = encoder_directory(path)
-        if directory is None:
-            raise UserInputError(
-                f"`encoder` directory {path} holds no saved TFDEncoder (config.json + model.safetensors, at "
-                "its top or in encoder/)"
-            )
-        encoder = TFDEncoder.from_pretrained(directory)
-    elif _HUB_ID.match(spec) and not path.exists():
-        encoder = TFDEncoder.from_pretrained(spec)
-    else:
-        raise UserInputError(
-            f"`encoder` {spec!r} is neither a backbone name ({', '.join(BACKBONES)}), nor an existing "
-            "directory, nor a Hub repo id (namespace/name)"
-        )
+    encoder = TFDEncoder.from_pretrained(locate_encoder(spec))
     if image_size is not None and image_size != encoder.image_size:
         raise UserInputError(
             f"`encoder` {spec!r} was saved at image_size={encoder.image_size}; it cannot run at {image_size} "
