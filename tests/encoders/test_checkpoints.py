@@ -16,11 +16,18 @@ from torch import nn
 from torchvision import transforms
 
 from lerobot_tfd.encoders import CheckpointError, SpaceTimeTransformer, TFDEncoder
+from lerobot_tfd.encoders import base as encoders_base
+from lerobot_tfd.encoders import checkpoints as encoders_checkpoints
 
 IN_MEAN, IN_STD = [0.485, 0.456, 0.406], [0.229, 0.224, 0.225]
 # The encoder folds /255 and ImageNet normalisation into one multiply-add, which rounds differently from
 # torchvision's two-step Normalize by ~1e-7 per pixel; through a random network that stays below 1e-4.
 PIPELINE_TOL = {"rtol": 1e-4, "atol": 1e-4}
+
+
+def test_checkpoint_error_is_one_class_under_its_three_names():
+    assert CheckpointError is encoders_base.CheckpointError is encoders_checkpoints.CheckpointError
+    assert issubclass(CheckpointError, ValueError)
 
 
 def _torchvision_resnet(depth: int) -> nn.Module:

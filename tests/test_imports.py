@@ -1,4 +1,4 @@
-"""The encoders import without cycles, function-level imports counted: the import graph read with `ast`."""
+"""The package imports without cycles, function-level imports counted: the import graph read with `ast`."""
 
 from __future__ import annotations
 
@@ -6,9 +6,6 @@ import ast
 from pathlib import Path
 
 import lerobot_tfd
-from lerobot_tfd.encoders import CheckpointError as from_package
-from lerobot_tfd.encoders.base import CheckpointError
-from lerobot_tfd.encoders.checkpoints import CheckpointError as from_checkpoints
 
 PACKAGE_DIR = Path(lerobot_tfd.__file__).resolve().parent
 ENCODERS = "lerobot_tfd.encoders"
@@ -118,22 +115,18 @@ def import_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
     return cycles
 
 
-def test_the_encoders_have_no_import_cycle():
+def test_the_package_has_no_import_cycle():
+    """Every module of `lerobot_tfd`, each edge an import that can run (at the top or inside a function)."""
     graph, _ = import_graph(PACKAGE_DIR, "lerobot_tfd")
-    encoders = {m for m in graph if m == ENCODERS or m.startswith(f"{ENCODERS}.")}
-    assert len(encoders) > 10 and graph[f"{ENCODERS}.registry"] >= {f"{ENCODERS}.efficientnet"}
-    assert [cycle for cycle in import_cycles(graph) if encoders.intersection(cycle)] == []
+    assert len(graph) == len(list(PACKAGE_DIR.rglob("*.py"))) > 60
+    assert graph[f"{ENCODERS}.registry"] >= {f"{ENCODERS}.efficientnet"}
+    assert import_cycles(graph) == []
 
 
 def test_no_encoder_module_defers_an_import_of_the_package():
     """A function-level import of a `lerobot_tfd` module is how a cycle hides; the encoders need none."""
     _, deferred = import_graph(PACKAGE_DIR, "lerobot_tfd")
     assert {m: sorted(t) for m, t in deferred.items() if m.startswith(ENCODERS) and t} == {}
-
-
-def test_checkpoint_error_is_one_class_under_its_three_names():
-    assert from_package is CheckpointError is from_checkpoints
-    assert issubclass(CheckpointError, ValueError)
 
 
 def _write(root: Path, files: dict[str, str]) -> Path:
