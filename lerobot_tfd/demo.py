@@ -31,7 +31,7 @@ package), and `--base_weights=random --embed=false` compares a randomly initiali
 copy, on purpose.
 """
 
-# No `from __future__ import annotations`: LeRobot's `parser.wrap` reads the config class off the annotation.
+from __future__ import annotations
 
 import dataclasses
 import json

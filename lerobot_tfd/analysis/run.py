@@ -11,7 +11,7 @@ Each encoder embeds every frame once; the embeddings feed the t-SNE, the probe, 
 `cam_mass_frames.csv`, `metrics.json` and `metrics.md`.
 """
 
-# No `from __future__ import annotations`: LeRobot's `parser.wrap` reads the config class off the annotation.
+from __future__ import annotations
 
 import csv
 import dataclasses
@@ -245,7 +245,7 @@ class CamRows:
     cam: np.ndarray
 
     @classmethod
-    def of(cls, cfg: AnalyzeConfig, frames: AnalysisFrames) -> "CamRows":
+    def of(cls, cfg: AnalyzeConfig, frames: AnalysisFrames) -> CamRows:
         none = np.zeros(0, dtype=int)
         want_cam = "gradcam" in cfg.analyses
         scenes = scene_rows(frames, cfg.cam.scenes) if want_cam else none
