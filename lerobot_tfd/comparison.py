@@ -1,21 +1,21 @@
-"""Comparing two policies honestly: paired episodes, intervals on the difference, and the sample it would take.
+"""Comparing two policies honestly: paired episodes, intervals on the difference, the sample it would take.
 
-Both policies of a comparison are evaluated on the same start states -- the same environment seeds, episode for
-episode -- so the episode-to-episode variance of the start state is paid once, not twice. The outcome of a pair
-is the per-episode difference `d = success_b - success_a` (-1, 0 or 1); the difference in success rate is its
-mean.
+Both policies of a comparison are evaluated on the same start states -- the same environment seeds, episode
+for episode -- so the episode-to-episode variance of the start state is paid once, not twice. The outcome of a
+pair is the per-episode difference `d = success_b - success_a` (-1, 0 or 1); the difference in success rate is
+its mean.
 
-* One training seed: a **paired bootstrap** over episodes (resampling the pairs) for the 95 % interval, and the
-  **exact McNemar test** (a two-sided binomial test on the discordant pairs) for "no difference".
+* One training seed: a **paired bootstrap** over episodes (resampling the pairs) for the 95 % interval, and
+  the **exact McNemar test** (a two-sided binomial test on the discordant pairs) for "no difference".
 * Several training seeds: a **hierarchical bootstrap** -- resample the seeds, then the episodes within each
   resampled seed -- because the seeds, not only the episodes, vary (each seed is a different policy).
 * `sample_size`: from the measured variance components (between seeds, between episodes of a seed), how many
-  seeds and episodes would resolve a given difference (e.g. the paper's 3 points on MetaWorld); `fewest_seeds`:
-  below how many seeds no number of episodes can.
+  seeds and episodes would resolve a given difference (e.g. the paper's 3 points on MetaWorld);
+  `fewest_seeds`: below how many seeds no number of episodes can.
 
 Outcomes are matched by environment seed (`pair_by_seed`): two runs with different seeds or episode counts are
-refused, never silently compared unpaired; two policies trained for other tasks, views or action sizes are refused
-too (`check_comparable`).
+refused, never silently compared unpaired; two policies trained for other tasks, views or action sizes are
+refused too (`check_comparable`).
 """
 
 from __future__ import annotations
@@ -72,8 +72,13 @@ def check_comparable(a: str, a_config: Any, b: str, b_config: Any) -> None:
     sizes or inputs; facts one of them does not record (a dataset not written by `lerobot-tfd-record`) are
     not compared."""
     fa, fb = _policy_facts(a_config), _policy_facts(b_config)
-    what = {"task": "tasks", "suite": "suites", "views": "views (image key -> camera)",
-            "action": "action sizes", "inputs": "inputs (key -> shape)"}  # fmt: skip
+    what = {
+        "task": "tasks",
+        "suite": "suites",
+        "views": "views (image key -> camera)",
+        "action": "action sizes",
+        "inputs": "inputs (key -> shape)",
+    }
     differ = [
         f"{what[k]}: {a} {fa[k]!r}, {b} {fb[k]!r}"
         for k in what
@@ -89,14 +94,15 @@ def check_comparable(a: str, a_config: Any, b: str, b_config: Any) -> None:
 def pair_by_seed(
     a: Mapping[Hashable, bool], b: Mapping[Hashable, bool], what: str = "the two policies"
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(a, b) as aligned 0/1 arrays over the environment seeds both were evaluated on -- which must be the same
-    seeds; otherwise an `UnpairedError` naming the seeds one of them lacks."""
+    """(a, b) as aligned 0/1 arrays over the environment seeds both were evaluated on -- which must be the
+    same seeds; otherwise an `UnpairedError` naming the seeds one of them lacks."""
     only_a, only_b = sorted(set(a) - set(b)), sorted(set(b) - set(a))
     if only_a or only_b:
         raise UnpairedError(
-            f"{what} were not evaluated on the same start states: seeds only in the first {only_a[:10]}"
-            f"{' ...' if len(only_a) > 10 else ''}, only in the second {only_b[:10]}{' ...' if len(only_b) > 10 else ''}"
-            " -- resume the interrupted evaluation so that both have every episode"
+            f"{what} were not evaluated on the same start states: seeds only in the first "
+            f"{only_a[:10]}{' ...' if len(only_a) > 10 else ''}, only in the second "
+            f"{only_b[:10]}{' ...' if len(only_b) > 10 else ''} -- resume the interrupted evaluation so that "
+            "both have every episode"
         )
     seeds = sorted(a)
     return np.array([bool(a[s]) for s in seeds], float), np.array([bool(b[s]) for s in seeds], float)
@@ -116,8 +122,9 @@ def lerobot_eval_outcomes(eval_info: Mapping, start_seed: int) -> dict[Hashable,
         reported = [ep.get("seed") for ep in metrics.get("per_episode") or []]
         if reported and reported != seeds:
             raise UnpairedError(
-                f"task {task.get('task_group')} {task.get('task_id')}: episodes ran on env seeds {reported[:5]}..., "
-                f"not {start_seed}, {start_seed + 1}, ... -- was it evaluated with --seed={start_seed}?"
+                f"task {task.get('task_group')} {task.get('task_id')}: episodes ran on env seeds "
+                f"{reported[:5]}..., not {start_seed}, {start_seed + 1}, ... -- was it evaluated with "
+                f"--seed={start_seed}?"
             )
         for seed, ok in zip(seeds, successes, strict=True):
             out[seed if len(tasks) == 1 else (task.get("task_group"), task.get("task_id"), seed)] = ok
@@ -156,8 +163,8 @@ def hierarchical_bootstrap(
     level: float = 0.95,
 ) -> tuple[float, float, float]:
     """(difference, lower, upper) over several training seeds, one (a, b) pair of episode arrays per seed: the
-    mean over seeds of each seed's paired difference, and a bootstrap that resamples the seeds and then, within
-    each drawn seed, its episodes."""
+    mean over seeds of each seed's paired difference, and a bootstrap that resamples the seeds and then,
+    within each drawn seed, its episodes."""
     diffs = [np.asarray(b, float) - np.asarray(a, float) for a, b in pairs]
     if not diffs or any(len(d) == 0 for d in diffs):
         raise ValueError("need one or more seeds, each with one or more paired episodes")
@@ -183,7 +190,10 @@ def mcnemar_exact(a: Sequence[float], b: Sequence[float]) -> dict:
 
 def reading(diff: float, lo: float, hi: float, a: str, b: str, episodes: int) -> str:
     """One honest sentence about a difference and its 95 % interval (in success-rate points)."""
-    span = f"{100 * diff:+.1f} points, 95 % interval [{100 * lo:+.1f}, {100 * hi:+.1f}], {episodes} paired episodes"
+    span = (
+        f"{100 * diff:+.1f} points, 95 % interval [{100 * lo:+.1f}, {100 * hi:+.1f}], "
+        f"{episodes} paired episodes"
+    )
     if lo <= 0 <= hi:
         return f"No difference shown at this size: {b} - {a} = {span}; the interval includes 0."
     better = b if diff > 0 else a
@@ -226,8 +236,8 @@ def compare(
         method = "hierarchical bootstrap (seeds, then episodes)"
     pooled_a, pooled_b = np.concatenate([p[0] for p in pairs]), np.concatenate([p[1] for p in pairs])
     episodes = len(pooled_a)
-    return PairedComparison(a, b, diff, (lo, hi), method, len(pairs), episodes, mcnemar_exact(pooled_a, pooled_b),
-                            reading(diff, lo, hi, a, b, episodes))  # fmt: skip
+    mcnemar, sentence = mcnemar_exact(pooled_a, pooled_b), reading(diff, lo, hi, a, b, episodes)
+    return PairedComparison(a, b, diff, (lo, hi), method, len(pairs), episodes, mcnemar, sentence)
 
 
 # ---------------------------------------------------------------------------------------------- power

@@ -52,16 +52,18 @@ from lerobot_tfd.rundir import atomic_write_json, check_same_settings
 
 logger = logging.getLogger("lerobot_tfd.demo")
 
-# Per budget: what each step runs. `tiny` is for the tests; `default` takes 11.3 min on a 2-core CPU (measured);
-# `full` is the paper's scale (a GPU, and real Ego4D FHO through --fho_root). The evaluation's envs step in
-# worker processes (`async_envs`) where episodes are long enough to repay starting them (measured: ~4 s a worker
-# here), in this process for the tests' tiny ones. An evaluation episode is as long as the demonstrations'
-# `max_steps` unless `episode_length` says otherwise (`tiny`: 20 steps, a smoke test).
+# Per budget: what each step runs. `tiny` is for the tests; `default` takes 11.3 min on a 2-core CPU
+# (measured); `full` is the paper's scale (a GPU, and real Ego4D FHO through --fho_root). The evaluation's
+# envs step in worker processes (`async_envs`) where episodes are long enough to repay starting them
+# (measured: ~4 s a worker here), in this process for the tests' tiny ones. An evaluation episode is as long
+# as the demonstrations' `max_steps` unless `episode_length` says otherwise (`tiny`: 20 steps, a smoke test).
 BUDGETS: dict[str, dict] = {
     "tiny": {
         "synth": {"tasks": ["drawer-open-v3"], "train_rollouts": 2, "val_rollouts": 1, "train_perturbed": 1,
-                  "val_perturbed": 1, "image_size": 64, "window": 16, "wander_steps": [20, 30], "post_steps": 8},
-        "finetune": {"image_size": 64, "num_frames": 4, "steps": 6, "batch_size": 2, "lr": 1e-4, "log_freq": 2},
+                  "val_perturbed": 1, "image_size": 64, "window": 16, "wander_steps": [20, 30],
+                  "post_steps": 8},
+        "finetune": {"image_size": 64, "num_frames": 4, "steps": 6, "batch_size": 2, "lr": 1e-4,
+                     "log_freq": 2},
         "record": {"n_episodes": 3, "image_size": 64, "steps_after_success": 20},
         "bc": {"steps": 30, "batch_size": 16, "log_freq": 10},
         "eval": {"n_episodes": 2, "batch_size": 2, "episode_length": 20, "async_envs": False},
@@ -72,7 +74,8 @@ BUDGETS: dict[str, dict] = {
         "synth": {"tasks": ["drawer-open-v3", "button-press-topdown-v3", "door-open-v3", "window-open-v3"],
                   "train_rollouts": 4, "val_rollouts": 2, "train_perturbed": 1, "val_perturbed": 1,
                   "image_size": 112, "window": 32},
-        "finetune": {"image_size": 112, "num_frames": 8, "steps": 250, "batch_size": 4, "lr": 1e-4, "log_freq": 25},
+        "finetune": {"image_size": 112, "num_frames": 8, "steps": 250, "batch_size": 4, "lr": 1e-4,
+                     "log_freq": 25},
         "record": {"n_episodes": 10, "image_size": 112, "max_steps": 200, "steps_after_success": 200},
         "bc": {"steps": 1000, "batch_size": 32, "log_freq": 100},
         "eval": {"n_episodes": 30, "batch_size": 10, "episode_length": None, "async_envs": True},
@@ -86,8 +89,8 @@ BUDGETS: dict[str, dict] = {
                             "coffee-button-v3"],
                   "train_rollouts": 50, "val_rollouts": 10, "train_perturbed": 10, "val_perturbed": 3,
                   "image_size": 224, "window": 48},
-        "finetune": {"image_size": 224, "num_frames": 16, "steps": 20000, "batch_size": 8, "lr": 3e-5, "log_freq": 100,
-                     "save_freq": 1000},
+        "finetune": {"image_size": 224, "num_frames": 16, "steps": 20000, "batch_size": 8, "lr": 3e-5,
+                     "log_freq": 100, "save_freq": 1000},
         "record": {"n_episodes": 25, "image_size": 224, "steps_after_success": 500},
         "bc": {"steps": 20000, "batch_size": 32, "log_freq": 500},
         "eval": {"n_episodes": 50, "batch_size": 10, "episode_length": None, "async_envs": True},
@@ -97,8 +100,19 @@ BUDGETS: dict[str, dict] = {
     },
 }  # fmt: skip
 
-STEPS = ["synth", "finetune", "record", "embed_base", "embed_tfd", "bc_base", "bc_tfd", "eval_base", "eval_tfd",
-         "analysis", "report"]  # fmt: skip
+STEPS = [
+    "synth",
+    "finetune",
+    "record",
+    "embed_base",
+    "embed_tfd",
+    "bc_base",
+    "bc_tfd",
+    "eval_base",
+    "eval_tfd",
+    "analysis",
+    "report",
+]
 EVAL_SEED = 100_000  # held-out environment seeds (the demonstrations use seeds from 0)
 
 
@@ -261,13 +275,14 @@ def finetune_steps(cfg: DemoConfig, b: dict, out: Path) -> list[Step]:
 
 
 def record_steps(cfg: DemoConfig, b: dict, out: Path) -> list[Step]:
-    """`lerobot-tfd-record`: MetaWorld expert demonstrations of the policy's task as a LeRobotDataset. As in R3M's
-    protocol the expert's episodes run the whole episode (not ending at success): evaluation scores success
-    at the final step, and a policy that never saw the expert hold the goal drifts off it (measured here: 0 / 30
-    final-step successes after demonstrations cut 20 steps after success, 3 / 10 with whole episodes). The
-    default budget's episodes are 200 steps, for the demonstrations and the evaluation alike (`max_steps` =
-    `episode_length`), not MetaWorld's 500: the drawer-open expert succeeds well before step 200, and the two
-    evaluations of 30 whole 500-step episodes were 514 of the 1175 s the demo took with them."""
+    """`lerobot-tfd-record`: MetaWorld expert demonstrations of the policy's task as a LeRobotDataset. As in
+    R3M's protocol the expert's episodes run the whole episode (not ending at success): evaluation scores
+    success at the final step, and a policy that never saw the expert hold the goal drifts off it (measured
+    here: 0 / 30 final-step successes after demonstrations cut 20 steps after success, 3 / 10 with whole
+    episodes). The default budget's episodes are 200 steps, for the demonstrations and the evaluation alike
+    (`max_steps` = `episode_length`), not MetaWorld's 500: the drawer-open expert succeeds well before step
+    200, and the two evaluations of 30 whole 500-step episodes were 514 of the 1175 s the demo took with
+    them."""
     r, demos = b["record"], out / "demos"
     argv = [
         _bin("lerobot-tfd-record"),
@@ -286,7 +301,7 @@ def record_steps(cfg: DemoConfig, b: dict, out: Path) -> list[Step]:
 
 
 def _encoder_flags(cfg: DemoConfig, b: dict, label: str) -> dict:
-    """How the commands name one of the two encoders (the base needs its size and weights; a saved one not)."""
+    """How the commands name one of the two encoders (the base with its size and weights, a saved one not)."""
     base = label == "base"
     return {
         "encoder": _encoders(cfg, Path(cfg.output_dir).expanduser().resolve())[label],
@@ -320,7 +335,7 @@ def embed_steps(cfg: DemoConfig, b: dict, out: Path) -> list[Step]:
 
 
 def bc_steps(cfg: DemoConfig, b: dict, out: Path) -> list[Step]:
-    """`lerobot-train --policy.type=tfd_bc` on the base and the fine-tuned encoder: same data, seed, budget."""
+    """`lerobot-train --policy.type=tfd_bc` on the base and the TFD encoder: same data, seed, budget."""
     bc, steps = b["bc"], []
     for label in _encoders(cfg, out):
         run_dir = out / f"bc_{label}"
@@ -406,7 +421,8 @@ def _check_output_dir(cfg: DemoConfig, out: Path) -> None:
         previous = json.loads(marker.read_text())["settings"]
         if not cfg.resume:
             raise DemoError(
-                f"{out} holds a demo run already; pass --resume=true to continue it, or choose another --output_dir"
+                f"{out} holds a demo run already; pass --resume=true to continue it, or choose "
+                "another --output_dir"
             )
         now = cfg.settings()
         try:
@@ -443,7 +459,8 @@ def _check_disk(cfg: DemoConfig, out: Path) -> None:
     free = shutil.disk_usage(probe).free / 1e9
     if free < need:
         raise DemoError(
-            f"not enough disk for the `{cfg.budget}` budget: {free:.2f} GB free at {probe}, about {need} GB needed"
+            f"not enough disk for the `{cfg.budget}` budget: {free:.2f} GB free at {probe}, "
+            f"about {need} GB needed"
         )
 
 
@@ -477,8 +494,8 @@ def run_step(step: Step, log_path: Path, echo: bool = True) -> float:
         raise DemoError(
             f"step `{step.name}` ({step.title}) failed with exit code {code} after {seconds:.0f} s.\n"
             f"  its log: {log_path}\n  rerun the step alone: {step.command()}\n"
-            f"  or continue the demo (finished steps are kept): lerobot-tfd-demo --output_dir={log_path.parents[1]} "
-            "--resume=true (with the same other flags)"
+            "  or continue the demo (finished steps are kept): "
+            f"lerobot-tfd-demo --output_dir={log_path.parents[1]} --resume=true (with the same other flags)"
         )
     if not step.done_when.exists():
         raise DemoError(

@@ -57,8 +57,8 @@ class EvalFHOConfig:
             or (self.max_batches is not None and self.max_batches < 1)
         ):
             raise ValueError(
-                f"`batch_size` and `max_batches` must be >= 1 and `num_workers` >= 0, got {self.batch_size=}, "
-                f"{self.max_batches=}, {self.num_workers=}"
+                "`batch_size` and `max_batches` must be >= 1 and `num_workers` >= 0, got "
+                f"{self.batch_size=}, {self.max_batches=}, {self.num_workers=}"
             )
 
 

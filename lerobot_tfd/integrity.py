@@ -37,7 +37,7 @@ def sha256_file(path: str | Path) -> str:
 
 
 def check_hash(path: str | Path, expected: str | None, recorded_in: str) -> None:
-    """Raise `IntegrityError` when `path`'s content hash is not `expected` (None: nothing recorded, no check)."""
+    """Raise `IntegrityError` when `path`'s content hash is not `expected` (None: none recorded, no check)."""
     if expected is None:
         return
     actual = sha256_file(path)
@@ -71,5 +71,6 @@ def load_safetensors(path: str | Path, device: str | torch.device = "cpu") -> di
         return load_file(str(path), device=str(device))
     except SafetensorError as e:
         raise IntegrityError(
-            f"{path}: not a readable safetensors file ({e}) -- truncated or damaged? download or save it again"
+            f"{path}: not a readable safetensors file ({e}) -- truncated or damaged? "
+            "download or save it again"
         ) from e

@@ -161,7 +161,8 @@ class _Doc:
         atomic_write_text(self.root / "report.md", "\n".join(self.md))
         style = (
             "body{font-family:system-ui,sans-serif;max-width:980px;margin:2em auto;padding:0 1em;color:#222}"
-            "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:4px 8px;font-size:14px}"
+            "table{border-collapse:collapse;margin:1em 0}"
+            "td,th{border:1px solid #ccc;padding:4px 8px;font-size:14px}"
             "th{background:#f3f3f3}img{max-width:100%}pre{background:#f6f8fa;padding:10px;overflow-x:auto}"
             "figcaption{font-size:13px;color:#555}code{background:#f6f8fa}"
         )
@@ -218,8 +219,13 @@ def success_rates(info: dict) -> dict:
     flags = eval_successes(info)
     k, n = sum(flags), len(flags)
     lo, hi = wilson_ci(k, n)
-    return {"successes": k, "episodes": n, "rate": k / n if n else float("nan"), "ci95": [lo, hi],
-            "pc_success_lerobot": info["overall"]["pc_success"]}  # fmt: skip
+    return {
+        "successes": k,
+        "episodes": n,
+        "rate": k / n if n else float("nan"),
+        "ci95": [lo, hi],
+        "pc_success_lerobot": info["overall"]["pc_success"],
+    }
 
 
 def analysis_numbers(entry: dict) -> dict:
@@ -256,7 +262,10 @@ def describe_origin(origin: dict) -> str:
     weights = f"the weights of `{Path(source).name}`" if source else "a random initialisation"
     text = f"`{origin['backbone']}` at {origin['image_size']} px, from {weights}"
     if origin["tfd_fine_tuned"]:
-        text += f", then fine-tuned with the Task Fusion Decoder (tasks `{origin['tfd_tasks']}`, {origin['tfd_steps']} steps)"
+        text += (
+            f", then fine-tuned with the Task Fusion Decoder (tasks `{origin['tfd_tasks']}`, "
+            f"{origin['tfd_steps']} steps)"
+        )
     return text
 
 
@@ -303,7 +312,7 @@ def gather(src: Sources) -> dict:
 
 
 def write_report(out: Path) -> dict:
-    """Write `report.json`, `report.md` and `report.html` of the demo in `out`; returns `report.json`'s dict."""
+    """Write `report.json`, `report.md` and `report.html` of the demo in `out`; returns the report's dict."""
     src = Sources.read(out)
     headline = gather(src)
     atomic_write_json(out / "report.json", headline)
@@ -337,15 +346,15 @@ def _headline(d: _Doc, headline: dict) -> None:
     d.p(
         f"**Headline -- does TFD fine-tuning help this policy?** Success {_fmt(s['tfd']['rate'])} (TFD) vs "
         f"{_fmt(s['base']['rate'])} (base) on the same {p['episodes']} start states: paired difference "
-        f"**{100 * p['diff']:+.1f} points, 95 % interval [{100 * lo:+.1f}, {100 * hi:+.1f}]** ({p['method']}; "
-        f"exact McNemar p = {p['mcnemar']['p_value']:.3g}, {p['mcnemar']['b_only']} episodes only TFD solved, "
-        f"{p['mcnemar']['a_only']} only the base). {p['sentence']}"
+        f"**{100 * p['diff']:+.1f} points, 95 % interval [{100 * lo:+.1f}, {100 * hi:+.1f}]** "
+        f"({p['method']}; exact McNemar p = {p['mcnemar']['p_value']:.3g}, {p['mcnemar']['b_only']} episodes "
+        f"only TFD solved, {p['mcnemar']['a_only']} only the base). {p['sentence']}"
         + (
             " One training seed and one task: this is a small-sample check, not the paper's claim; "
             "`scripts/paper_claim.sh` measures that with power."
             if p["seeds"] == 1
             else ""
-        )  # fmt: skip
+        )
     )
 
 
@@ -360,18 +369,19 @@ def _intro(d: _Doc, cfg: dict, headline: dict) -> None:
     caveat = (
         ""
         if base["source_checkpoint"]
-        else " The base has **no pretrained weights** (a random initialisation): this compares 'TFD fine-tuned' "
-        "with 'not trained', not a pretrained encoder with its TFD fine-tuning."
+        else " The base has **no pretrained weights** (a random initialisation): this compares 'TFD "
+        "fine-tuned' with 'not trained', not a pretrained encoder with its TFD fine-tuning."
     )
     d.p(
         f"Budget `{cfg['budget']}`, seed {cfg['seed']}, task `{cfg['task']}` (view `{cfg['camera']}`); "
-        f"{total / 60:.1f} min of steps. The base encoder was fine-tuned with the Task Fusion Decoder on {data}; "
-        "behaviour-cloning policies (`tfd_bc`) were trained with LeRobot on the base and on the fine-tuned "
-        "encoder from the same demonstrations and seed, and evaluated in LeRobot's eval loop on held-out seeds."
-        f"{caveat}"
+        f"{total / 60:.1f} min of steps. The base encoder was fine-tuned with the Task Fusion Decoder on "
+        f"{data}; behaviour-cloning policies (`tfd_bc`) were trained with LeRobot on the base and on the "
+        "fine-tuned encoder from the same demonstrations and seed, and evaluated in LeRobot's eval loop on "
+        f"held-out seeds.{caveat}"
     )
     d.p(
-        f"**Base policy's encoder:** {describe_origin(base)}. **TFD policy's encoder:** {describe_origin(tfd)}."
+        f"**Base policy's encoder:** {describe_origin(base)}. **TFD policy's encoder:** "
+        f"{describe_origin(tfd)}."
     )
 
 
@@ -380,12 +390,12 @@ def _success_section(d: _Doc, src: Sources, headline: dict) -> None:
     rows = []
     for label in LABELS:
         s = headline["success"][label]
-        rows.append([f"tfd_bc on {label}", f"{s['successes']} / {s['episodes']}", _fmt(s["rate"]),
-                     f"[{_fmt(s['ci95'][0])}, {_fmt(s['ci95'][1])}]"])  # fmt: skip
+        ci = f"[{_fmt(s['ci95'][0])}, {_fmt(s['ci95'][1])}]"
+        rows.append([f"tfd_bc on {label}", f"{s['successes']} / {s['episodes']}", _fmt(s["rate"]), ci])
     p = headline["paired"]
-    rows.append(["tfd - base (paired)", f"{p['mcnemar']['b_only']} vs {p['mcnemar']['a_only']} discordant",
-                 f"{100 * p['diff']:+.1f} points", f"[{100 * p['ci95'][0]:+.1f}, {100 * p['ci95'][1]:+.1f}] "
-                 "(paired bootstrap)"])  # fmt: skip
+    discordant = f"{p['mcnemar']['b_only']} vs {p['mcnemar']['a_only']} discordant"
+    ci = f"[{100 * p['ci95'][0]:+.1f}, {100 * p['ci95'][1]:+.1f}] (paired bootstrap)"
+    rows.append(["tfd - base (paired)", discordant, f"{100 * p['diff']:+.1f} points", ci])
     d.table(
         ["policy", "successes", "success rate", "95% CI (Wilson; paired bootstrap for the difference)"], rows
     )
@@ -396,10 +406,10 @@ def _success_section(d: _Doc, src: Sources, headline: dict) -> None:
         else f", shortened from MetaWorld's {MAX_EPISODE_STEPS} by the budget"
     )
     d.p(
-        f"Both policies ran on the same start states: environment seeds {src.demo['eval_seed']}.. (demonstrations "
-        f"use seeds from {src.settings['seed']}); success is MetaWorld's at the final step of each {length}-step "
-        f"episode (R3M's protocol{shortened}, `tfd_metaworld`). Per-episode outcomes are in `report.json` "
-        "(`episodes`)."
+        f"Both policies ran on the same start states: environment seeds {src.demo['eval_seed']}.. "
+        f"(demonstrations use seeds from {src.settings['seed']}); success is MetaWorld's at the final step "
+        f"of each {length}-step episode (R3M's protocol{shortened}, `tfd_metaworld`). Per-episode outcomes "
+        "are in `report.json` (`episodes`)."
     )
 
 
@@ -437,18 +447,27 @@ def _analysis_section(d: _Doc, src: Sources, analysis: dict) -> None:
     rows = []
     for label, a in analysis.items():
         mass = "--" if a["cam_mass"] is None else _with_ci(a["cam_mass"], a["cam_mass_ci95"])
-        rows.append([label, mass, _fmt(a["uniform_floor"]),
-                     _with_ci(a["probe_balanced_accuracy"], a["probe_ci95"]),
-                     _with_ci(a["silhouette"], a["silhouette_ci95"])])  # fmt: skip
-    header = ["encoder", "CAM mass in boxes [95% CI]", "uniform floor", "before/after probe [95% CI]",
-              "silhouette [95% CI]"]  # fmt: skip
+        probe = _with_ci(a["probe_balanced_accuracy"], a["probe_ci95"])
+        silhouette = _with_ci(a["silhouette"], a["silhouette_ci95"])
+        rows.append([label, mass, _fmt(a["uniform_floor"]), probe, silhouette])
+    header = [
+        "encoder",
+        "CAM mass in boxes [95% CI]",
+        "uniform floor",
+        "before/after probe [95% CI]",
+        "silhouette [95% CI]",
+    ]
     d.table(header, rows)
     m = src.metrics
-    d.p(f"{m['frames']['frames']} frames of {m['frames']['episodes']} episodes: {m['source']}. "
-        f"CAM: {m['cam']['method']} of the embedding's `{m['cam']['target']}` at "
-        f"{', '.join(sorted(set(m['cam']['layers'].values())))}.")  # fmt: skip
-    for name, caption in (("gradcam.png", "Grad-CAM: original, base, fine-tuned (after the state change)."),
-                          ("tsne.png", "t-SNE of per-frame embeddings, before / after the state change.")):  # fmt: skip
+    d.p(
+        f"{m['frames']['frames']} frames of {m['frames']['episodes']} episodes: {m['source']}. CAM: "
+        f"{m['cam']['method']} of the embedding's `{m['cam']['target']}` at "
+        f"{', '.join(sorted(set(m['cam']['layers'].values())))}."
+    )
+    for name, caption in (
+        ("gradcam.png", "Grad-CAM: original, base, fine-tuned (after the state change)."),
+        ("tsne.png", "t-SNE of per-frame embeddings, before / after the state change."),
+    ):
         if (src.out / "analysis" / name).exists():
             d.image(src.out / "analysis" / name, caption)
 
@@ -458,13 +477,16 @@ SCALE_UP = (
     "lerobot-tfd-demo --budget=full --fho_root=/data/ego4d/v2 --output_dir=outputs/tfd_full\n\n"
     "# fusion fine-tuning on several GPUs\n"
     "accelerate launch --num_processes=4 -m lerobot_tfd.train --encoder=r3m-resnet50 \\\n"
-    "    --encoder_weights=~/.r3m/r3m_50/model.pt --data.root=/data/ego4d/v2 --steps=20000 --batch_size=16 \\\n"
+    "    --encoder_weights=~/.r3m/r3m_50/model.pt --data.root=/data/ego4d/v2 --steps=20000 "
+    "--batch_size=16 \\\n"
     "    --output_dir=outputs/tfd_r3m50 --push_to_hub=true --repo_id=<user>/tfd-r3m50\n\n"
     "# the policy on the Hub encoder, trained and pushed by LeRobot\n"
-    "lerobot-train --policy.type=tfd_bc --policy.encoder=<user>/tfd-r3m50 --dataset.repo_id=<user>/<demos> \\\n"
+    "lerobot-train --policy.type=tfd_bc --policy.encoder=<user>/tfd-r3m50 "
+    "--dataset.repo_id=<user>/<demos> \\\n"
     "    --steps=20000 --policy.push_to_hub=true --policy.repo_id=<user>/tfd_bc_drawer\n\n"
     "# the paper's benchmark table\n"
-    "lerobot-tfd-benchmark --encoders='[r3m-resnet50, <user>/tfd-r3m50]' --suite=metaworld --seeds='[0,1,2]'"
+    "lerobot-tfd-benchmark --encoders='[r3m-resnet50, <user>/tfd-r3m50]' --suite=metaworld "
+    "--seeds='[0,1,2]'"
 )
 
 
@@ -476,6 +498,7 @@ def _reproduce_section(d: _Doc, steps: list[dict], seconds: dict) -> None:
     )
     d.code("\n\n".join(f"# {s['name']}: {s['title']}\n{s['command']}" for s in steps))
     d.p(
-        "Scale up: real Ego4D FHO (annotations + `full_scale/` or `clips/`), the paper's budget, GPUs, the Hub:"
+        "Scale up: real Ego4D FHO (annotations + `full_scale/` or `clips/`), the paper's budget, "
+        "GPUs, the Hub:"
     )
     d.code(SCALE_UP)

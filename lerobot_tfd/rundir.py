@@ -205,8 +205,8 @@ def check_not_source(
         else:
             continue
         raise ValueError(
-            f"{what} {out} {relation} the source {src} ({name}): writing it would replace what is being read, "
-            f"whatever --overwrite says; choose another {option}"
+            f"{what} {out} {relation} the source {src} ({name}): writing it would replace what is being "
+            f"read, whatever --overwrite says; choose another {option}"
         )
 
 
@@ -266,7 +266,8 @@ def check_same_settings(
     saved: Mapping[str, Any], now: Mapping[str, Any], keys: Iterable[str], *, what: str
 ) -> None:
     """Raise a `ValueError` naming every key of `keys` whose value differs between the saved settings of a run
-    and the current ones: `cannot resume <what>: settings differ from the interrupted run (k: saved a, now b)`."""
+    and the current ones:
+    `cannot resume <what>: settings differ from the interrupted run (k: saved a, now b)`."""
     differ = [k for k in keys if saved.get(k) != now.get(k)]
     if differ:
         diff = "; ".join(f"{k}: saved {saved.get(k)!r}, now {now.get(k)!r}" for k in differ)

@@ -5,9 +5,10 @@
     lerobot-tfd-analyze gradcam --source=dataset --dataset.root=data/mw_drawer --encoders='[runs/tfd_all]'
 
 Frames come from held-out simulated rollouts (`--source=sim`, exact boxes), an Ego4D-layout FHO directory
-(`--source=fho --fho.root=...`) or a LeRobotDataset (`--source=dataset --dataset.repo_id=... | --dataset.root=...`).
-Each encoder embeds every frame once; the embeddings feed the t-SNE, the probe, the silhouette and the
-`before_after` CAM target (`--cam.target=before_after`). Written to `output_dir`: `gradcam.png`, `tsne.png`, `tsne_points.csv`,
+(`--source=fho --fho.root=...`) or a LeRobotDataset
+(`--source=dataset --dataset.repo_id=... | --dataset.root=...`). Each encoder embeds every frame once; the
+embeddings feed the t-SNE, the probe, the silhouette and the `before_after` CAM target
+(`--cam.target=before_after`). Written to `output_dir`: `gradcam.png`, `tsne.png`, `tsne_points.csv`,
 `cam_mass_frames.csv`, `metrics.json` and `metrics.md`.
 """
 
@@ -188,8 +189,8 @@ def load_analysis_encoder(cfg: AnalyzeConfig, spec: str, label: str, device: tor
 
 
 def scene_rows(frames: AnalysisFrames, n: int) -> np.ndarray:
-    """The grid's scenes, chosen by rule, not by eye: episodes spread evenly, and in each the after-state-change
-    frame (with boxes when there are any) nearest the middle of its after part."""
+    """The grid's scenes, chosen by rule, not by eye: episodes spread evenly, and in each the
+    after-state-change frame (with boxes when there are any) nearest the middle of its after part."""
     episodes = np.unique(frames.episode)
     rows = []
     for e in episodes[spread(len(episodes), n)]:
@@ -218,27 +219,29 @@ def metrics_table(result: dict) -> str:
         lines.append(
             f"| {label} | {_fmt(mass['mean'], mass['ci95']) if mass else '--'} | "
             f"{_fmt(mass['floor']) if mass else '--'} | {mass['frames'] if mass else 0} | "
-            f"{_fmt(sep['probe_balanced_accuracy'], sep['probe_ci95'])} | {_fmt(sep['silhouette'], sep['silhouette_ci95'])} |"
+            f"{_fmt(sep['probe_balanced_accuracy'], sep['probe_ci95'])} | "
+            f"{_fmt(sep['silhouette'], sep['silhouette_ci95'])} |"
         )
     c = result["frames"]
     notes = [
         "",
-        f"Frames: {c['frames']} ({c['before']} before, {c['after']} after the state change) of {c['episodes']} "
-        f"episodes -- {result['source']}.",
+        f"Frames: {c['frames']} ({c['before']} before, {c['after']} after the state change) of "
+        f"{c['episodes']} episodes -- {result['source']}.",
         f"CAM: {result['cam']['method']} on the embedding's `{result['cam']['target']}` scalar "
-        f"({cam_lib.__name__}); mass = share of map energy inside the union of the gripper/hand and object boxes, "
-        "averaged over after-state-change frames; floor = the boxes' share of the image (a uniform map's value).",
-        f"Probe: logistic regression on standardised embeddings, {result['probe_folds']}-fold cross-validation by "
-        "episode, balanced accuracy (0.5 = chance). Silhouette: Euclidean, in embedding space. Intervals: "
-        f"percentile bootstrap over episodes ({result['n_boot']} resamples).",
+        f"({cam_lib.__name__}); mass = share of map energy inside the union of the gripper/hand and object "
+        "boxes, averaged over after-state-change frames; floor = the boxes' share of the "
+        "image (a uniform map's value).",
+        f"Probe: logistic regression on standardised embeddings, {result['probe_folds']}-fold "
+        "cross-validation by episode, balanced accuracy (0.5 = chance). Silhouette: Euclidean, in embedding "
+        f"space. Intervals: percentile bootstrap over episodes ({result['n_boot']} resamples).",
     ]
     return "\n".join(lines + notes) + "\n"
 
 
 @dataclass
 class CamRows:
-    """The frames that get a CAM: the grid's `scenes`, and the after-state-change frames with boxes (`mass`, the
-    CAM mass); `cam` is their union (empty without the `gradcam` analysis)."""
+    """The frames that get a CAM: the grid's `scenes`, and the after-state-change frames with boxes (`mass`,
+    the CAM mass); `cam` is their union (empty without the `gradcam` analysis)."""
 
     scenes: np.ndarray
     mass: np.ndarray
@@ -310,8 +313,8 @@ def _checked_frames(cfg: AnalyzeConfig) -> AnalysisFrames:
     logger.info("frames: %s -- %s", frames.counts(), frames.source)
     if frames.num_episodes < 2:
         raise AnalysisInputError(
-            f"the analysis needs at least 2 episodes (the probe is cross-validated by episode); the source gave "
-            f"{frames.num_episodes}"
+            "the analysis needs at least 2 episodes (the probe is cross-validated by episode); the source "
+            f"gave {frames.num_episodes}"
         )
     return frames
 
@@ -363,7 +366,7 @@ def _encoder_cams(
     entry: dict,
     figures: Figures,
 ) -> str:
-    """The CAMs of `rows.cam`: the CAM mass into `entry`, the grid's maps into `figures`; returns the layer."""
+    """The CAMs of `rows.cam`: CAM mass into `entry`, the grid's maps into `figures`; returns the layer."""
     direction = (
         cam_lib.before_after_direction(emb, frames.after) if cfg.cam.target == "before_after" else None
     )
@@ -391,8 +394,8 @@ def _cam_mass(
     geometry: cam_lib.InputGeometry,
     figures: Figures,
 ) -> dict:
-    """Share of CAM energy inside the boxes over `mass_rows`, with its bootstrap interval over episodes and the
-    uniform floor; the per-frame values go to `figures.mass_rows_csv`."""
+    """Share of CAM energy inside the boxes over `mass_rows`, with its bootstrap interval over episodes and
+    the uniform floor; the per-frame values go to `figures.mass_rows_csv`."""
     masks = np.stack([geometry.mask(frames.boxes[i]) for i in mass_rows])
     fractions = stats.cam_mass(np.stack([by_row[i] for i in mass_rows]), masks)
     floors = masks.mean(axis=(1, 2))
@@ -496,9 +499,9 @@ def _write_gradcam(
         grid_cams,
         notes,
         f"{cfg.cam.method} of the embedding's `{cfg.cam.target}` scalar at each encoder's last spatial layer",
-        "Scenes: per episode (spread evenly), the after-state-change frame nearest the middle of the after part. "
-        "Maps scaled to [0, 1] per frame; CAM mass = share of the map inside the dashed boxes, over all "
-        "after-state-change frames.",
+        "Scenes: per episode (spread evenly), the after-state-change frame nearest the middle of the after "
+        "part. Maps scaled to [0, 1] per frame; CAM mass = share of the map inside the dashed boxes, over "
+        "all after-state-change frames.",
     )
 
 
@@ -506,12 +509,13 @@ def _analyze_and_print(cfg: AnalyzeConfig) -> None:
     result = run_analysis(cfg)
     print((Path(cfg.output_dir) / "metrics.md").read_text())
     print(
-        f"took {result['timings_s']['total']} s; files in {cfg.output_dir}: {sorted(result['files'].values())}"
+        f"took {result['timings_s']['total']} s; files in {cfg.output_dir}: "
+        f"{sorted(result['files'].values())}"
     )
 
 
 def main() -> None:
-    """`lerobot-tfd-analyze` entry point; `lerobot-tfd-analyze gradcam ...` / `tsne ...` runs that analysis alone."""
+    """`lerobot-tfd-analyze`; `lerobot-tfd-analyze gradcam ...` / `tsne ...` runs that analysis alone."""
     argv = sys.argv[1:]
     if argv and argv[0] in ANALYSES:
         argv = [f"--analyses=[{argv[0]}]", *argv[1:]]

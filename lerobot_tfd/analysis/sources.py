@@ -170,7 +170,8 @@ def simulated_episodes(
         while made < episodes_per_task:
             if attempt >= 4 * episodes_per_task + 4:
                 raise AnalysisInputError(
-                    f"the MetaWorld expert changed the state of {task!r} in only {made} of {attempt} held-out rollouts"
+                    f"the MetaWorld expert changed the state of {task!r} in only {made} of {attempt} "
+                    "held-out rollouts"
                 )
             job = sim_fho.RolloutJob(
                 task, "analysis", attempt, False, sim_fho.job_seed(seed, task, "analysis", attempt)
@@ -271,8 +272,8 @@ def lerobot_frames(
     if found is None:
         raise AnalysisInputError(
             f"dataset {ds.repo_id} has no state-change annotation for the before/after split: looked for the "
-            f"per-frame key(s) {keys} in meta/info.json `features` (true from the state change on; `next.success` "
-            "of a MetaWorld recording counts from its first success)"
+            f"per-frame key(s) {keys} in meta/info.json `features` (true from the state change on; "
+            "`next.success` of a MetaWorld recording counts from its first success)"
         )
     hf = ds.hf_dataset.with_format(None)
     ep_col = np.asarray(hf["episode_index"])
@@ -286,7 +287,8 @@ def lerobot_frames(
         first = np.flatnonzero(flags[idx])
         if first.size == 0:
             raise AnalysisInputError(
-                f"episode {ep} of {ds.repo_id} never has `{found}` true, so it has no after-state-change frames"
+                f"episode {ep} of {ds.repo_id} never has `{found}` true, so it has "
+                "no after-state-change frames"
             )
         pick = idx if per_episode is None else idx[spread(len(idx), per_episode)]
         rows += pick.tolist()
@@ -301,5 +303,6 @@ def lerobot_frames(
         after=np.array(after, dtype=bool),
         frame_index=frame_idx[rows],
         episode_names=[f"episode {ep}" for ep in chosen],
-        source=f"LeRobotDataset {ds.repo_id} ({image_key}), episodes {chosen}; before/after = first `{found}`",
+        source=f"LeRobotDataset {ds.repo_id} ({image_key}), episodes {chosen}; "
+        f"before/after = first `{found}`",
     )

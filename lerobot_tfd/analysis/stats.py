@@ -82,7 +82,7 @@ def separability(
     seed: int = 0,
     n_boot: int = 2000,
 ) -> dict:
-    """Linear-probe balanced accuracy (cross-validated by episode) and silhouette, each with a 95 % interval."""
+    """Linear-probe balanced accuracy (cross-validated by episode) and silhouette, with 95 % intervals."""
     from sklearn.linear_model import LogisticRegression
     from sklearn.metrics import silhouette_samples
     from sklearn.model_selection import GroupKFold
@@ -107,8 +107,9 @@ def separability(
     for fold, (train, test) in enumerate(GroupKFold(n_splits=k).split(x, y, groups)):
         if y[train].all() or not y[train].any():
             raise AnalysisInputError(
-                f"probe fold {fold}: its training episodes hold only {'after' if y[train].all() else 'before'}-"
-                "state-change frames; give more episodes with both kinds of frames"
+                f"probe fold {fold}: its training episodes hold only "
+                f"{'after' if y[train].all() else 'before'}-state-change frames; give more episodes with "
+                "both kinds of frames"
             )
         probe = make_pipeline(StandardScaler(), LogisticRegression(max_iter=5000))
         probe.fit(x[train], y[train])

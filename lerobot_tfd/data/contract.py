@@ -6,12 +6,12 @@ dict per clip with exactly these keys (T frames, K box slots):
     frames       uint8   (T, 3, H, W)  RGB frames of the clip, in time order, all of one size
     oscc_label   int64   ()            1 if the clip contains an object state change, else 0
     oscc_mask    bool    ()            True if `oscc_label` is annotated for this clip
-    pnr_target   float32 (T,)          distribution over the T frames: one-hot at the frame nearest the point of
-                                       no return for a state-change clip, uniform 1/T for a clip without one
+    pnr_target   float32 (T,)          distribution over the T frames: one-hot at the frame nearest the point
+                                       of no return of a state-change clip, else uniform 1/T
     pnr_mask     bool    ()            True if `pnr_target` is annotated
-    keyframe     int64   ()            index in [0, T) of the frame the SCOD tokens look at (`h_s`): the labelled
-                                       PNR / box frame when known, else the middle frame T // 2
-    boxes        float32 (K, 4)        normalised (cx, cy, w, h) in [0, 1] of the keyframe's boxes; padding rows 0
+    keyframe     int64   ()            index in [0, T) of the frame the SCOD tokens look at (`h_s`): the
+                                       labelled PNR / box frame when known, else the middle frame T // 2
+    boxes        float32 (K, 4)        keyframe boxes, normalised (cx, cy, w, h) in [0, 1]; padding rows 0
     box_labels   int64   (K,)          class index of each box (see `SCOD_CLASSES`); padding rows 0
     box_mask     bool    (K,)          True for real boxes, False for padding
     scod_mask    bool    ()            True if the keyframe's boxes are annotated (an empty annotated frame is

@@ -8,10 +8,11 @@ Layout of `root` (what the Ego4D CLI writes, e.g. `<out>/v1`, or what `lerobot-t
 
 Sampling, after EgoVLP / the Ego4D baselines (`_sample_frames_gen_labels`):
 
-* OSCC/PNR windows: T frames spread evenly over the window, frame k at `lo + floor(k * n / T)` for the n frames
-  lo..hi. Training uses a random sub-window of 5/8 to 8/8 of the window (EgoVLP: U(5, 8) s of 8 s), enlarged
-  to the whole window on the side that would cut the PNR out; validation the whole window. The PNR label is
-  the sampled frame nearest the PNR frame; the keyframe for `h_s` is that frame (middle frame for negatives).
+* OSCC/PNR windows: T frames spread evenly over the window, frame k at `lo + floor(k * n / T)` for the n
+  frames lo..hi. Training uses a random sub-window of 5/8 to 8/8 of the window (EgoVLP: U(5, 8) s of 8 s),
+  enlarged to the whole window on the side that would cut the PNR out; validation the whole window. The PNR
+  label is the sampled frame nearest the PNR frame; the keyframe for `h_s` is that frame (middle frame for
+  negatives).
 * SCOD frames (pre, pnr and post of every annotation, one sample each): T frames spread over pre..post, the
   annotated frame put exactly at its nearest slot, which is the keyframe. From the baselines' JPEG folders
   (the three annotated frames only) the other slots show the nearest annotated frame; `meta.sampled_frames`
@@ -78,7 +79,7 @@ def nearest_index(frames: list[int], target: int) -> int:
 
 
 def sample_window(clip: OSCCClip, train: bool, rng: np.random.Generator) -> tuple[int, int]:
-    """The frames lo..hi to sample from: the whole window (validation) or a random sub-window containing the PNR."""
+    """The frames lo..hi to sample from: the whole window (validation) or a random sub-window with the PNR."""
     lo, hi = clip.start_frame, clip.end_frame
     if not train:
         return lo, hi
@@ -133,7 +134,8 @@ class FHODataset(Dataset):
         tasks: which annotation files to read -- OSCC/PNR clips when "oscc" or "pnr" is in it, SCOD frames
             when "scod" is.
         source: frames from `video`, `jpeg` or `auto`.
-        skip_bad: skip (and count, by reason) clips with bad annotations or unreadable frames instead of raising.
+        skip_bad: skip (and count, by reason) clips with bad annotations or unreadable frames instead of
+            raising.
         classes: SCOD class names; Ego4D object types map onto them via `contract.EGO4D_OBJECT_TYPES`.
         seed: base of the per-sample randomness.
     """
@@ -225,7 +227,8 @@ class FHODataset(Dataset):
     def __getitem__(self, index: int) -> dict:
         """Sample `index` of the contract; with `skip_bad`, a clip whose frames cannot be read comes back as a
         skip marker `{"skipped": {"clip_id", "split", "reason"}}` -- never replaced by another clip --
-        which `fho_collate` leaves out of the batch and hands on, so every skip is counted where it happens."""
+        which `fho_collate` leaves out of the batch and hands on, so every skip is counted where it
+        happens."""
         try:
             return self._load(index)
         except FrameReadError as e:
@@ -236,7 +239,7 @@ class FHODataset(Dataset):
             return {"skipped": {"clip_id": self.item_id(index), "split": self.split, "reason": e.reason}}
 
     def item_id(self, index: int) -> str:
-        """The unique id of sample `index`: the OSCC/PNR clip's `unique_id`, or the SCOD frame's `clip_key`."""
+        """The unique id of sample `index`: the OSCC/PNR clip's `unique_id` or the SCOD frame's `clip_key`."""
         kind, item = self.items[index]
         return item.unique_id if kind == "oscc" else item.clip_key
 
@@ -335,7 +338,7 @@ class FHODataset(Dataset):
     def _transform(
         self, video: torch.Tensor, boxes: tv_tensors.BoundingBoxes | None, rng: np.random.Generator
     ):  # noqa: ANN202
-        """Crop / resize / flip the (T, 3, H, W) clip and its boxes; returns (clip, (boxes, keep mask) | None)."""
+        """Crop / resize / flip the (T, 3, H, W) clip and its boxes -> (clip, (boxes, keep mask) | None)."""
         size = self.image_size
         video = tv_tensors.Video(video)
         h, w = video.shape[-2:]

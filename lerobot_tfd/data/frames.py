@@ -246,8 +246,8 @@ def open_store(root: str | Path, source: str = "auto") -> VideoStore | JpegStore
     if source == "jpeg" or jpeg.available():
         return jpeg
     raise FrameReadError(
-        f"{root}: no frames found -- expected videos in full_scale/ or clips/, or JPEG folders in frames_jpeg/ or "
-        "pre_pnr_post_frames/"
+        f"{root}: no frames found -- expected videos in full_scale/ or clips/, or JPEG folders in "
+        "frames_jpeg/ or pre_pnr_post_frames/"
     )
 
 

@@ -67,9 +67,8 @@ STATE_TASKS = [
     "handle-press-v3",
     "coffee-button-v3",
 ]
-PERTURB_OFFSET = np.array(
-    [0.0, -0.18, 0.18]
-)  # where the perturbed expert thinks the object is, relative to it
+# where the perturbed expert thinks the object is, relative to it
+PERTURB_OFFSET = np.array([0.0, -0.18, 0.18])
 WANDER_LOW, WANDER_HIGH = np.array([-0.25, 0.40, 0.20]), np.array([0.25, 0.55, 0.30])
 MOVE_EPS = 1e-3  # joint displacement (m or rad) under which the object counts as unmoved
 

@@ -1,31 +1,31 @@
-"""The Fanuc Manipulation demonstrations (Open-X-Embodiment `berkeley_fanuc_manipulation`, RLDS / TFDS 0.1.0) as a
-LeRobotDataset v3 that `tfd_bc` trains on (`lerobot-tfd-fanuc`).
+"""The Fanuc Manipulation demonstrations (Open-X-Embodiment `berkeley_fanuc_manipulation`, RLDS / TFDS 0.1.0)
+as a LeRobotDataset v3 that `tfd_bc` trains on (`lerobot-tfd-fanuc`).
 
     lerobot-tfd-fanuc --src=~/tensorflow_datasets/berkeley_fanuc_manipulation/0.1.0 \\
         --repo_id=<you>/berkeley_fanuc_manipulation --root=data/fanuc [--push_to_hub=true]
 
 Reading needs no TensorFlow: the builder directory's `dataset_info.json` names the shards and `features.json`
 the feature layout; each shard is a TFRecord of one flattened `tf.train.Example` per episode (RLDS steps as
-`steps/<feature>` lists, booleans as int64, images as PNG bytes, text as bytes). Episodes are streamed one at a
-time (memory bounded by one episode) and checked: every feature present, lengths agreeing, finite values,
+`steps/<feature>` lists, booleans as int64, images as PNG bytes, text as bytes). Episodes are streamed one at
+a time (memory bounded by one episode) and checked: every feature present, lengths agreeing, finite values,
 `is_first` only at the first step and `is_last` only at the last.
 
 Written features (the paper imitates **joint velocities** from joint angles + image, section 4.4):
 
-    observation.images.main / .wrist   (224, 224, 3)  main and wrist cameras (video, or PNG with --video=false)
+    observation.images.main / .wrist   (224, 224, 3)  main and wrist cameras (video; PNG with --video=false)
     observation.state                  (7,)   6 joint angles (rad) + gripper open status, = RLDS state[0:7]
     observation.joint_velocities       (6,)   recorded joint velocities, RLDS state[7:13]
     observation.end_effector_pose      (7,)   xyz + quaternion, RLDS end_effector_state
     action                             (7,)   joint-velocity target (6) + gripper command (1), see below
-    teleop_action                      (6,)   the recorded operational-space teleop command, RLDS action (a key
-                                              LeRobot does not treat as an action or an observation)
+    teleop_action                      (6,)   the recorded operational-space teleop command, RLDS action (a
+                                              key LeRobot does not treat as an action or an observation)
 
 Action derivation, per episode: the joint-velocity target is the recorded velocity `state[7:13]` when those
 are not all zero and agree with the joint angles; otherwise (the release is reported to store zeros there) the
-forward difference of the joint angles at 10 Hz, `(q[t+1] - q[t]) * 10`, with 0 at the last step (the arm stops
-at the end of a demonstration). `--velocity_source` forces either. The gripper command is the next step's
-gripper open status (the last step keeps its own). Images are kept as stored (RGB); `--swap_rb` flips channel
-order for copies that stored BGR.
+forward difference of the joint angles at 10 Hz, `(q[t+1] - q[t]) * 10`, with 0 at the last step (the arm
+stops at the end of a demonstration). `--velocity_source` forces either. The gripper command is the next
+step's gripper open status (the last step keeps its own). Images are kept as stored (RGB); `--swap_rb` flips
+channel order for copies that stored BGR.
 """
 
 from __future__ import annotations
@@ -76,7 +76,8 @@ class FanucConfig:
         repo_id: dataset id, also its Hub repo when pushed.
         root: output directory (default: LeRobot's cache, $HF_LEROBOT_HOME/<repo_id>); must not exist unless
             `overwrite`.
-        overwrite: replace an existing `root` -- atomically: the old dataset stays until the new one is complete.
+        overwrite: replace an existing `root` -- atomically: the old dataset stays until the new one is
+            complete.
         episodes: indices (in reading order, 0 .. episodes in the source - 1) of the episodes to convert
             (default: all); reading stops after the last one.
         video: store the cameras as video (LeRobot's default codec) instead of PNG in parquet.
@@ -259,8 +260,8 @@ def gripper_command(state: np.ndarray) -> np.ndarray:
 def iter_episodes(
     builder: Builder, report: ConversionReport, skip_bad: bool, wanted: set[int] | None = None
 ) -> Any:
-    """Yield (global index, shard, record, decoded episode), streaming shard by shard; with `wanted`, only those
-    episodes are decoded, and no record after the last of them is read."""
+    """Yield (global index, shard, record, decoded episode), streaming shard by shard; with `wanted`, only
+    those episodes are decoded, and no record after the last of them is read."""
     index = 0
     last = max(wanted) if wanted else None
     for shard in builder.shards:
@@ -350,7 +351,8 @@ def convert(cfg: FanucConfig) -> tuple[Path, ConversionReport]:
     outside = sorted(i for i in wanted or () if not 0 <= i < total)
     if outside:
         raise FanucConversionError(
-            f"--episodes {outside} are not episodes of {builder.path}: its {total} episodes are 0..{total - 1}"
+            f"--episodes {outside} are not episodes of {builder.path}: its "
+            f"{total} episodes are 0..{total - 1}"
         )
     with atomic_dataset_dir(root, overwrite=cfg.overwrite) as tmp:
         dataset = LeRobotDataset.create(
@@ -441,7 +443,7 @@ def render_card(
 
 
 def push(cfg: FanucConfig, root: Path) -> None:
-    """Publish the dataset (LeRobot's upload and `v3.0` tag), then replace LeRobot's generic card with ours."""
+    """Publish the dataset (LeRobot's upload, `v3.0` tag), then replace LeRobot's generic card by ours."""
     from huggingface_hub import HfApi
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 

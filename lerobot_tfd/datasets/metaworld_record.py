@@ -43,12 +43,14 @@ class RecordConfig:
         root: where to write it (default: LeRobot's cache, `$HF_LEROBOT_HOME/<repo_id>`). Must not exist.
         suite: `metaworld` (scripted experts), or `kitchen` / `adroit` (re-rendered Minari demonstrations,
             `lerobot_tfd.datasets.minari_record`).
-        task: a MetaWorld v3 task (`drawer-open-v3`), a kitchen task (`sdoor_open`, ...) or `pen` / `relocate`.
+        task: a MetaWorld v3 task (`drawer-open-v3`), a kitchen task (`sdoor_open`, ...) or `pen` /
+            `relocate`.
         n_episodes: successful episodes to keep (Minari: the first n episodes).
         minari_dataset: the local Minari dataset id for the kitchen and adroit suites.
         max_attempts: rollouts to try before giving up (default 3 x n_episodes).
         cameras: MetaWorld camera names (corner, corner2, corner3, topview, behindGripper, gripperPOV) or the
-            paper's views (left = corner2, right = corner3, top = topview); kitchen / adroit: the suite's views.
+            paper's views (left = corner2, right = corner3, top = topview); kitchen / adroit: the suite's
+            views.
         image_size: square image side (LeRobot's env: 480).
         render: `lerobot` (the env's look, shadows included) or `fast` (no shadows, ~6x cheaper on a CPU).
         seed: reset seed of the first rollout; rollout i uses seed + i.
@@ -203,8 +205,8 @@ def record_metaworld(cfg: RecordConfig) -> Path:
         while len(kept) < cfg.n_episodes:
             if attempt >= max_attempts:
                 raise RuntimeError(
-                    f"only {len(kept)} of {cfg.n_episodes} expert rollouts of {cfg.task} succeeded in {max_attempts} "
-                    f"attempts (failed seeds {failed}); raise --max_attempts or --max_steps"
+                    f"only {len(kept)} of {cfg.n_episodes} expert rollouts of {cfg.task} succeeded in "
+                    f"{max_attempts} attempts (failed seeds {failed}); raise --max_attempts or --max_steps"
                 )
             seed = cfg.seed + attempt
             attempt += 1

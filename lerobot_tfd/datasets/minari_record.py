@@ -71,13 +71,14 @@ def _adroit_state(infos: dict, t: int, dataset_id: str) -> dict:
     state = infos.get("state") if isinstance(infos, dict) else None
     if not isinstance(state, dict) or "qpos" not in state:
         raise ValueError(
-            f"Minari dataset {dataset_id!r} has no infos['state'] (qpos, qvel, target) to re-render its episodes from"
+            f"Minari dataset {dataset_id!r} has no infos['state'] (qpos, qvel, target) to re-render its "
+            "episodes from"
         )
     return {k: np.asarray(v[t]) for k, v in state.items()}
 
 
 def record_minari(cfg: Any) -> Path:
-    """Convert `cfg.minari_dataset` into a LeRobotDataset with `cfg.cameras` views (see the module docstring)."""
+    """Convert `cfg.minari_dataset` into a LeRobotDataset with `cfg.cameras` views (module docstring)."""
     import mujoco
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.utils.constants import HF_LEROBOT_HOME
@@ -141,9 +142,8 @@ def record_minari(cfg: Any) -> Path:
             for t in range(len(actions)):
                 if suite == "kitchen":
                     qpos, qvel = _kitchen_state(obs, t)
-                    getattr(sim, "robot_env", sim).set_state(
-                        qpos, qvel
-                    )  # KitchenEnv keeps its MujocoEnv inside
+                    # KitchenEnv keeps its MujocoEnv inside
+                    getattr(sim, "robot_env", sim).set_state(qpos, qvel)
                     state = np.asarray(obs["observation"][t][:9], dtype=np.float32)
                 else:
                     sim.set_env_state(_adroit_state(episode.infos, t, cfg.minari_dataset))

@@ -2,7 +2,8 @@
 
 TFRecord framing (TensorFlow's `tensorflow/core/lib/io/record_writer.cc`), per record:
 
-    uint64 length (little endian) | uint32 masked_crc32c(length bytes) | data[length] | uint32 masked_crc32c(data)
+    uint64 length (little endian) | uint32 masked_crc32c(length bytes) | data[length]
+    | uint32 masked_crc32c(data)
 
 with `masked(crc) = ((crc >> 15) | (crc << 17)) + 0xa282ead8 (mod 2^32)` over CRC-32C (Castagnoli, computed by
 `google-crc32c`). `tf.train.Example` (`tensorflow/core/example/{example,feature}.proto`) is rebuilt here as a

@@ -44,9 +44,10 @@ def check_weights_given(spec: str, weights: str | None, option: str = "encoder_w
         return
     raise MissingWeightsError(
         f"backbone {spec!r} has no pretrained weights installed and `{option}` names none: the encoder would "
-        f"be a randomly initialised network. Pass `--{option}=<its original checkpoint>` (e.g. R3M's model.pt), "
-        f"`--{option}={RANDOM_WEIGHTS}` if a random encoder is what you want, or an encoder with weights: a "
-        "pretrained backbone (imagenet-efficientnet-lite0), a saved TFDEncoder directory or a Hub id"
+        f"be a randomly initialised network. Pass `--{option}=<its original checkpoint>` (e.g. R3M's "
+        f"model.pt), `--{option}={RANDOM_WEIGHTS}` if a random encoder is what you want, or an encoder with "
+        "weights: a pretrained backbone (imagenet-efficientnet-lite0), a saved TFDEncoder "
+        "directory or a Hub id"
     )
 
 

@@ -56,8 +56,8 @@ class SuiteEnvConfig(EnvConfig):
     def _check_task(self) -> None:
         if not self.task or "," in self.task:
             raise ValueError(
-                f"env type {self.type!r} runs one task, got --env.task={self.task!r}; evaluate several tasks with "
-                "one lerobot-eval run each, or with lerobot-tfd-benchmark"
+                f"env type {self.type!r} runs one task, got --env.task={self.task!r}; evaluate several tasks "
+                "with one lerobot-eval run each, or with lerobot-tfd-benchmark"
             )
         suites.check(self.suite, self.task, self.camera)
 
@@ -121,7 +121,8 @@ class FrankaKitchenEnvConfig(SuiteEnvConfig):
 @EnvConfig.register_subclass("adroit")
 @dataclass
 class AdroitEnvConfig(SuiteEnvConfig):
-    """Adroit (gymnasium-robotics) pen or relocate; `camera` view_1 | top | view_4 (R3M's) or vil_camera | fixed."""
+    """Adroit (gymnasium-robotics) pen or relocate; `camera`: view_1 | top | view_4 (R3M's views) or
+    vil_camera | fixed."""
 
     suite: ClassVar[str] = "adroit"
     task: str = "pen"

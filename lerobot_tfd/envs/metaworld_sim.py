@@ -200,8 +200,8 @@ class CameraRenderer:
     def box_of_bodies(
         self, bodies: list[int], camera: str | None = None
     ) -> tuple[float, float, float, float] | None:
-        """Pixel box (x, y, width, height) around the visible geoms of `bodies` in `camera`'s image, clipped to
-        the image; None when nothing of them is in view."""
+        """Pixel box (x, y, width, height) around the visible geoms of `bodies` in `camera`'s image, clipped
+        to the image; None when nothing of them is in view."""
         corners = visible_geom_corners(self.env.model, self.env.data, bodies)
         if corners.shape[0] == 0:
             return None
@@ -290,7 +290,8 @@ def project_points(
     model: Any, data: Any, camera: str, width: int, height: int, points: np.ndarray
 ) -> np.ndarray:
     """Pinhole projection through a MuJoCo camera (looks along its -z, y up; vertical field of view
-    `cam_fovy`), then the same flips `CameraRenderer.render` applies. Returns (N, 3): x, y pixels and depth."""
+    `cam_fovy`), then the same flips `CameraRenderer.render` applies. Returns (N, 3): x, y pixels and
+    depth."""
     cam = camera_id(model, camera)
     rot = data.cam_xmat[cam].reshape(3, 3)  # columns: camera axes in world coordinates
     local = (np.asarray(points, dtype=np.float64) - data.cam_xpos[cam]) @ rot  # (N, 3) in the camera frame

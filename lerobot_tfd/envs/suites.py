@@ -37,7 +37,7 @@ from gymnasium import spaces
 from lerobot_tfd.envs import metaworld_sim as mw
 from lerobot_tfd.envs.metaworld_sim import FreeCamera
 
-# --------------------------------------------------------------------------------------------------- MetaWorld
+# -------------------------------------------------------------------------------------------------- MetaWorld
 METAWORLD_TASKS = ["assembly-v3", "bin-picking-v3", "button-press-topdown-v3", "drawer-open-v3", "hammer-v3"]
 METAWORLD_VIEWS = {"left": "corner2", "right": "corner3", "top": "topview"}
 
@@ -65,7 +65,8 @@ _PEN_CENTRE, _RELOCATE_CENTRE = (0.0, -0.2, 0.25), (0.0, -0.15, 0.1)
 
 
 def _like_pen_views(centre: tuple[float, float, float]) -> dict[str, FreeCamera]:
-    """Free cameras at the pen model's view_1 (-0.8, -0.8, 0.8) / view_4 (0.8, -0.8, 0.8) offsets, and a top view."""
+    """Free cameras at the pen model's view_1 (-0.8, -0.8, 0.8) and view_4 (0.8, -0.8, 0.8) offsets, and a
+    top view."""
     return {
         "view_1": FreeCamera(centre, 1.19, 37.0, -33.0),
         "view_4": FreeCamera(centre, 1.19, 143.0, -33.0),
@@ -142,8 +143,8 @@ def _make_gymnasium_robotics(env_id: str, **kwargs: Any) -> Any:
 
 class SuiteEnv(gym.Env):
     """Shared mechanics: lazy simulator creation (safe in AsyncVectorEnv workers), one camera, horizon and
-    success counting. Subclasses provide `_build`, `_step` and `_proprio` (and `_reset` where the simulator is not
-    a gymnasium env)."""
+    success counting. Subclasses provide `_build`, `_step` and `_proprio` (and `_reset` where the simulator is
+    not a gymnasium env)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
     horizon: int
@@ -231,16 +232,16 @@ class SuiteEnv(gym.Env):
 
     def render(self) -> np.ndarray:
         """The image of the current state: the last observation's (a copy), which shows this very state --
-        LeRobot's eval loop calls `render` after every step of the episodes it films, and rendering again would
-        double the cost of those steps. Before the first reset, a fresh render."""
+        LeRobot's eval loop calls `render` after every step of the episodes it films, and rendering again
+        would double the cost of those steps. Before the first reset, a fresh render."""
         if self._frame is not None:
             return self._frame.copy()
         self._ensure()
         return self._renderer.render(self.camera)
 
     def close(self) -> None:
-        """Free the renderer and the simulator; a later `reset` builds them again (LeRobot's eval loop may close
-        an env between evaluations)."""
+        """Free the renderer and the simulator; a later `reset` builds them again (LeRobot's eval loop may
+        close an env between evaluations)."""
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None

@@ -92,8 +92,8 @@ def dataset_views(root: str | Path) -> tuple[str | None, dict[str, str]]:
     cameras = meta.get("cameras") if "cameras" in meta else meta.get("camera_keys")
     if suite not in SUITE_NAMES or not isinstance(cameras, dict) or not cameras:
         raise ValueError(
-            f"{Path(root) / RECORD_FILE}: expected a `suite` ({', '.join(SUITE_NAMES)}) and a {{camera: image "
-            f"key}} map (`cameras` or `camera_keys`); got suite={suite!r}, cameras={cameras!r}"
+            f"{Path(root) / RECORD_FILE}: expected a `suite` ({', '.join(SUITE_NAMES)}) and a {{camera: "
+            f"image key}} map (`cameras` or `camera_keys`); got suite={suite!r}, cameras={cameras!r}"
         )
     return suite, {str(key): str(camera) for camera, key in cameras.items()}
 
@@ -159,8 +159,9 @@ class EnvViewInfoStep(InfoProcessorStep):
         against the env's, so the package says here which camera this env gives (and how to map another)."""
         if self.image_key in features.get(PipelineFeatureType.OBSERVATION, {}):
             logger.info(
-                "%s env: camera `%s` is view `%s` (--env.camera picks another view); a policy trained on another "
-                'camera key evaluates here with --rename_map=\'{"%s": "<its camera key>"}\'',
+                "%s env: camera `%s` is view `%s` (--env.camera picks another view); a policy trained on "
+                "another camera key evaluates here with "
+                '--rename_map=\'{"%s": "<its camera key>"}\'',
                 SUITE_NAMES.get(self.suite, self.suite),
                 self.image_key,
                 self.camera,

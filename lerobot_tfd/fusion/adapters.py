@@ -58,9 +58,8 @@ class SpatialAdapter(nn.Module):
     ) -> None:
         super().__init__()
         self.proj = nn.Linear(embed_dim, d_model)
-        self.pos = nn.Parameter(
-            torch.randn(1, num_patches, d_model) * 0.02
-        )  # learned spatial position embedding
+        # learned spatial position embedding
+        self.pos = nn.Parameter(torch.randn(1, num_patches, d_model) * 0.02)
         self.encoder = nn.ModuleList(
             EncoderLayer(d_model, num_heads, dim_feedforward, dropout) for _ in range(encoder_layers)
         )

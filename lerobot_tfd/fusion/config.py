@@ -1,20 +1,21 @@
-"""Configuration of the Task Fusion Decoder, its adapters and its losses -- with the answers to the questions the
-paper leaves open (shared/reference "Decisions left open"):
+"""Configuration of the Task Fusion Decoder, its adapters and its losses -- with the answers to the questions
+the paper leaves open (shared/reference "Decisions left open"):
 
 1. Depth and width: 4 post-norm layers of DETR's width -- d_model 256, 8 heads, FFN 1024, dropout 0.1 --
    instead of the authors' prototype (6 layers of 768 / 12 heads / FFN 2048, for 2 tokens). TFD's SCOD half
    *is* a DETR decoder; the width keeps the decoder small next to every encoder, and the depth keeps a fusion
    step within 15 % of the encoder with a linear head even where the encoder is cheapest (ResNet-18 at 112 px
    on a 2-core CPU: 6 layers cost 14-17 % there, 4 layers ~10 %; `benchmarks/fusion_step.py`). The
-   prototype: `--decoder.num_layers=6 --decoder.d_model=768 --decoder.num_heads=12 --decoder.dim_feedforward=2048`.
+   prototype: `--decoder.num_layers=6 --decoder.d_model=768 --decoder.num_heads=12` and
+   `--decoder.dim_feedforward=2048`.
 2. `h_t` for image encoders: one global token per frame (ResNet: avg-pooled layer4, ViT: CLS), projected to
    d_model, with a *learned* temporal position embedding of T entries (appendix: "a learnable time positional
    encoding"). For the TimeSformer the appendix uses the single clip CLS token (`video_h_t="cls"`);
    `"cls+frames"` adds the per-frame tokens of the joint pass.
-3. Keyframe for `h_s`: the labelled PNR / box frame when known (training positives, SCOD frames), otherwise the
-   middle frame T // 2 (negatives, inference) -- `lerobot_tfd.data.contract.default_keyframe`.
-4. Mixing OSCC/PNR and SCOD data: one shuffled stream of both clip sets; every sample carries per-task masks and
-   each loss averages over the samples labelled for it (`TFDCriterion`).
+3. Keyframe for `h_s`: the labelled PNR / box frame when known (training positives, SCOD frames), otherwise
+   the middle frame T // 2 (negatives, inference) -- `lerobot_tfd.data.contract.default_keyframe`.
+4. Mixing OSCC/PNR and SCOD data: one shuffled stream of both clip sets; every sample carries per-task masks
+   and each loss averages over the samples labelled for it (`TFDCriterion`).
 5. SCOD classes: hand and object-of-change (+ no-object); left and right hand merged because flip augmentation
    swaps them. DETR / Ego4D DETR weights: matching costs class 1, L1 5, GIoU 2; losses CE 1 (no-object 0.1),
    L1 5, GIoU 2.
@@ -37,8 +38,8 @@ class FusionConfig:
     """Decoder, adapter and loss settings (see the module docstring for why each default is what it is).
 
     Args:
-        tasks: `all` (OSCC + PNR + SCOD), `time` (OSCC + PNR) or `spatial` (SCOD): the paper's ablations. Tokens,
-            adapters, heads and losses of unused tasks are not built.
+        tasks: `all` (OSCC + PNR + SCOD), `time` (OSCC + PNR) or `spatial` (SCOD): the paper's ablations.
+            Tokens, adapters, heads and losses of unused tasks are not built.
         num_frames: T, frames per clip (the PNR head predicts over T frames).
         d_model, num_heads, num_layers, dim_feedforward, dropout, norm_first: the decoder.
         num_scod_tokens: SCOD task tokens (z3..z10), i.e. the most boxes a keyframe may have.
@@ -46,7 +47,8 @@ class FusionConfig:
         resnet_adapter_layers: transformer encoder layers over a ResNet's layer4 map before `h_s`.
         video_h_t: TimeSformer only -- `cls` (the paper) or `cls+frames`.
         cost_class, cost_bbox, cost_giou: Hungarian matching costs.
-        loss_ce, loss_bbox, loss_giou: SCOD loss term weights; `no_object_weight` down-weights no-object in CE.
+        loss_ce, loss_bbox, loss_giou: SCOD loss term weights; `no_object_weight` down-weights no-object in
+            CE.
         init_log_var: initial s_i = log(sigma_i^2) of the uncertainty weighting (0: sigma 1).
         aux_loss: DETR's auxiliary decoding losses. While training, the decoder also applies the SCOD heads
             after each of its first `num_layers - 1` layers (`aux_outputs`); each layer is matched on its own

@@ -1,4 +1,4 @@
-"""The Task Fusion Decoder (Huo et al. 2023, Eq. 1-3): task tokens that talk to each other, then to the encoder.
+"""The Task Fusion Decoder (Huo et al. 2023, Eq. 1-3): task tokens talk to each other, then to the encoder.
 
 Layer k, for the active task tokens z (z1 OSCC, z2 PNR, z3..z10 SCOD when `tasks="all"`):
 
@@ -158,9 +158,8 @@ class TaskFusionDecoder(nn.Module):
         d = cfg.d_model
         self.n_time = 2 if cfg.uses_time else 0  # z1 OSCC, z2 PNR
         self.n_space = cfg.num_scod_tokens if cfg.uses_space else 0  # z3..z10 SCOD
-        self.query_embed = nn.Parameter(
-            torch.randn(self.n_time + self.n_space, d) * 0.02
-        )  # task-token identity
+        # task-token identity
+        self.query_embed = nn.Parameter(torch.randn(self.n_time + self.n_space, d) * 0.02)
         self.layers = nn.ModuleList(
             FusionLayer(cfg, self.n_time, self.n_space) for _ in range(cfg.num_layers)
         )

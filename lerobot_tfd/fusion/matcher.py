@@ -1,8 +1,8 @@
 """Hungarian matching of SCOD token predictions to ground-truth boxes (DETR, Carion et al. 2020).
 
 Cost of assigning prediction i to target j: `cost_class * -p_i(class_j) + cost_bbox * L1(b_i, b_j)
-+ cost_giou * -GIoU(b_i, b_j)`, solved per sample with `scipy.optimize.linear_sum_assignment`. Each sample gets
-min(num_queries, num_targets) pairs.
++ cost_giou * -GIoU(b_i, b_j)`, solved per sample with `scipy.optimize.linear_sum_assignment`. Each sample
+gets min(num_queries, num_targets) pairs.
 """
 
 from __future__ import annotations

@@ -28,8 +28,8 @@ class TFDModel(nn.Module):
         d = config.d_model
         if encoder.is_video and config.num_frames > encoder.num_frames:
             raise ValueError(
-                f"`num_frames`={config.num_frames} exceeds what the TimeSformer takes ({encoder.num_frames}); build the "
-                f"encoder with num_frames >= {config.num_frames}"
+                f"`num_frames`={config.num_frames} exceeds what the TimeSformer takes "
+                f"({encoder.num_frames}); build the encoder with num_frames >= {config.num_frames}"
             )
         self.temporal = (
             TemporalAdapter(
