@@ -1,7 +1,7 @@
 """Fanuc RLDS inputs for tests and benchmarks.
 
-`REAL_FIXTURE` was written by the real TFDS writer (`tests/fixtures/fanuc/make_fixture.py`): 3 episodes of 7, 9
-and 6 steps. `write_builder` writes more episodes in the same layout (the fixture's dataset_info.json and
+`REAL_FIXTURE` was written by the real TFDS writer (`tests/fixtures/fanuc/make_fixture.py`): 3 episodes of 7,
+9 and 6 steps. `write_builder` writes more episodes in the same layout (the fixture's dataset_info.json and
 features.json, TFRecord shards of flattened Examples) with the package's own TFRecord writer, and can damage
 them on purpose.
 """
@@ -30,9 +30,8 @@ def joint_angles(i: int, n: int) -> np.ndarray:
 
 def _png(rng: np.random.Generator, size: int = 224) -> bytes:
     base = rng.integers(0, 255, size=(8, 8, 3), dtype=np.uint8)
-    img = np.kron(
-        base, np.ones((size // 8, size // 8, 1), dtype=np.uint8)
-    )  # blocky: realistic PNG sizes, fast
+    # blocky: realistic PNG sizes, fast
+    img = np.kron(base, np.ones((size // 8, size // 8, 1), dtype=np.uint8))
     buf = io.BytesIO()
     Image.fromarray(img).save(buf, format="PNG", compress_level=1)
     return buf.getvalue()

@@ -1,6 +1,7 @@
-"""Small Ego4D-FHO-layout data sets built by the tests, in the real format: annotation JSON with Ego4D's fields
-(the OSCC/PNR row below is the v2 train sample row of shared/reference), JPEG folders and MP4 videos whose
-frames say which frame they are (a grey level per frame number) and show SCOD boxes as white rectangles."""
+"""Small Ego4D-FHO-layout data sets built by the tests, in the real format: annotation JSON with Ego4D's
+fields (the OSCC/PNR row below is the v2 train sample row of shared/reference), JPEG folders and MP4 videos
+whose frames say which frame they are (a grey level per frame number) and show SCOD boxes as white
+rectangles."""
 
 from __future__ import annotations
 

@@ -17,7 +17,7 @@ from pathlib import Path
 
 
 def add_to_hub_cache(cache_dir: Path, repo_id: str, folder: Path, repo_type: str = "model") -> Path:
-    """Copy every file of `folder` into the cache as revision `main` of `repo_id`; returns the snapshot dir."""
+    """Copy every file of `folder` into the cache as revision `main` of `repo_id`; returns the snapshot."""
     kind = {"model": "models", "dataset": "datasets", "space": "spaces"}[repo_type]
     repo_dir = Path(cache_dir) / f"{kind}--{repo_id.replace('/', '--')}"
     files = sorted(p for p in Path(folder).rglob("*") if p.is_file())

@@ -1,6 +1,6 @@
-"""Tiny Minari datasets in Minari's real on-disk format (written by `minari.create_dataset_from_buffers`), in the
-layout of Minari's D4RL Kitchen and Adroit datasets (Adroit episodes carry `infos["state"]`, the env state that
-`set_env_state` takes, as Minari's Adroit datasets do)."""
+"""Tiny Minari datasets in Minari's real on-disk format (written by `minari.create_dataset_from_buffers`), in
+the layout of Minari's D4RL Kitchen and Adroit datasets (Adroit episodes carry `infos["state"]`, the env state
+that `set_env_state` takes, as Minari's Adroit datasets do)."""
 
 from __future__ import annotations
 

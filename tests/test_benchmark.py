@@ -77,11 +77,8 @@ def test_runner_writes_table_curves_and_json_and_resumes_exactly(tmp_path, monke
     calls.update(n=0, kill_at=3, seeds=[])
     with pytest.raises(KeyboardInterrupt):
         run_benchmark(tiny(tmp_path, resume=True, **cfg))
-    assert calls["seeds"] == [
-        100_000,
-        100_000,
-        100_001,
-    ]  # the cut-short step-2 evaluation, then the final one
+    # the cut-short step-2 evaluation, then the final one
+    assert calls["seeds"] == [100_000, 100_000, 100_001]
     calls.update(n=0, kill_at=-1, seeds=[])
     results = run_benchmark(tiny(tmp_path, resume=True, **cfg))
     assert calls["seeds"] == [100_001, 100_002]  # only the episodes the kill left out

@@ -57,8 +57,8 @@ def test_bootstrap_interval_of_two_pairs_is_its_whole_support():
 
 
 def test_a_difference_that_is_exactly_zero_is_not_float_dust():
-    # three seeds of 50 paired episodes: b loses 10, wins 8, wins 2 -> per-seed -0.2, +0.16, +0.04, mean exactly 0;
-    # summed in floats it is -2.3e-18, and an interval ending there read as "excludes 0"
+    # three seeds of 50 paired episodes: b loses 10, wins 8, wins 2 -> per-seed -0.2, +0.16, +0.04, mean
+    # exactly 0; summed in floats it is -2.3e-18, and an interval ending there read as "excludes 0"
     def seed(k: int) -> tuple[list[int], list[int]]:
         a, b = [0] * 50, [0] * 50
         for i in range(abs(k)):
@@ -85,8 +85,9 @@ def test_hierarchical_is_wider_than_pooling_when_seeds_disagree():
         b = rng.random(50) < p_b
         pairs.append((a.astype(float), b.astype(float)))
     _, lo_h, hi_h = hierarchical_bootstrap(pairs, n_boot=4000)
-    _, lo_p, hi_p = paired_bootstrap(np.concatenate([p[0] for p in pairs]), np.concatenate([p[1] for p in pairs]),
-                                     n_boot=4000)  # fmt: skip
+    _, lo_p, hi_p = paired_bootstrap(
+        np.concatenate([p[0] for p in pairs]), np.concatenate([p[1] for p in pairs]), n_boot=4000
+    )
     assert hi_h - lo_h > 1.5 * (hi_p - lo_p)
 
 
@@ -136,8 +137,15 @@ def test_lerobot_eval_outcomes_by_seed():
     assert lerobot_eval_outcomes(info_06, 100) == {100: True, 101: False, 102: True}
     # LeRobot 0.7.1's also names each episode's seed, which must be the ones --seed gave
     per_episode = [{"seed": 100 + i, "success": s} for i, s in enumerate([True, False, True])]
-    info_07 = {"per_task": [{"task_group": "t", "task_id": 0,
-                             "metrics": {"successes": [True, False, True], "per_episode": per_episode}}]}  # fmt: skip
+    info_07 = {
+        "per_task": [
+            {
+                "task_group": "t",
+                "task_id": 0,
+                "metrics": {"successes": [True, False, True], "per_episode": per_episode},
+            }
+        ]
+    }
     assert lerobot_eval_outcomes(info_07, 100) == {100: True, 101: False, 102: True}
     with pytest.raises(UnpairedError, match=r"ran on env seeds \[100, 101, 102\].*--seed=7"):
         lerobot_eval_outcomes(info_07, 7)
@@ -147,8 +155,12 @@ def test_lerobot_eval_outcomes_by_seed():
             {"task_group": "t", "task_id": 1, "metrics": {"successes": [False]}},
         ]
     }
-    assert lerobot_eval_outcomes(two, 5) == {("t", 0, 5): True, ("t", 0, 6): False, ("t", 0, 7): True,
-                                             ("t", 1, 5): False}  # fmt: skip
+    assert lerobot_eval_outcomes(two, 5) == {
+        ("t", 0, 5): True,
+        ("t", 0, 6): False,
+        ("t", 0, 7): True,
+        ("t", 1, 5): False,
+    }
 
 
 def _config(task="drawer-open-v3", camera="corner2", action=4, image=(3, 64, 64)):
@@ -159,7 +171,7 @@ def _config(task="drawer-open-v3", camera="corner2", action=4, image=(3, 64, 64)
         "input_features": {
             "observation.image": {"type": "VISUAL", "shape": list(image)},
             "observation.state": {"type": "STATE", "shape": [4]},
-        },  # fmt: skip
+        },
         "output_features": {"action": {"type": "ACTION", "shape": [action]}},
     }
 

@@ -138,9 +138,18 @@ def test_plan_uses_the_real_clis_with_one_seed(tmp_path):
     steps = plan(DemoConfig(output_dir=str(tmp_path), budget="default", seed=7))
     assert [s.name for s in steps] == STEPS[:-1]
     programs = [Path(s.argv[0]).name for s in steps]
-    assert programs == ["lerobot-tfd-synth", "lerobot-tfd-train", "lerobot-tfd-record", "lerobot-tfd-embed",
-                        "lerobot-tfd-embed", "lerobot-train", "lerobot-train", "lerobot-eval", "lerobot-eval",
-                        "lerobot-tfd-analyze"]  # fmt: skip
+    assert programs == [
+        "lerobot-tfd-synth",
+        "lerobot-tfd-train",
+        "lerobot-tfd-record",
+        "lerobot-tfd-embed",
+        "lerobot-tfd-embed",
+        "lerobot-train",
+        "lerobot-train",
+        "lerobot-eval",
+        "lerobot-eval",
+        "lerobot-tfd-analyze",
+    ]
     by_name = {s.name: s.argv for s in steps}
     for name in ("synth", "finetune", "record", "bc_base", "bc_tfd", "analysis"):
         assert "--seed=7" in by_name[name], name

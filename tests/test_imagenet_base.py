@@ -45,9 +45,8 @@ def test_lerobot_tfd_train_fine_tunes_the_pretrained_base(tmp_path, pretrained):
     tuned = TFDEncoder.from_pretrained(encoder_dir)
     assert tuned.backbone_name == NAME and tuned.source_checkpoint.endswith("efficientnet-lite0-57934424.pth")
     start = load_file(str(tmp_path / "run" / "checkpoints" / "last" / "model.safetensors"))
-    assert any(
-        k.startswith("model.spatial.encoder") for k in start
-    )  # a conv map: the adapter's encoder layers
+    # a conv map: the adapter's encoder layers
+    assert any(k.startswith("model.spatial.encoder") for k in start)
     # fine-tuned from the ImageNet weights, not from scratch: 2 AdamW steps at lr 1e-3 move each weight by
     # about 2e-3 at most (BatchNorm statistics aside)
     weights = [k for k in pretrained if k.endswith(".weight")]

@@ -1,6 +1,7 @@
-"""Every command in the README is checked: each `--flag` must be a field of the command's configuration (choice
-types such as `--policy.type=tfd_bc` and `--env.type=tfd_metaworld` resolved as LeRobot resolves them) and its
-value must decode to the field's type; scripts and benchmark files must exist; the Python examples run."""
+"""Every command in the README is checked: each `--flag` must be a field of the command's configuration
+(choice types such as `--policy.type=tfd_bc` and `--env.type=tfd_metaworld` resolved as LeRobot resolves them)
+and its value must decode to the field's type; scripts and benchmark files must exist; the Python examples
+run."""
 
 from __future__ import annotations
 
@@ -73,7 +74,7 @@ def _unwrap(t: typing.Any) -> typing.Any:
 
 
 def field_type(cls: type, path: list[str], flags: dict[str, str]) -> typing.Any:
-    """The type of the field `path` of `cls` (a `--a.b.c` flag), or an AssertionError naming what is missing."""
+    """The type of field `path` of `cls` (a `--a.b.c` flag), or an AssertionError naming what is missing."""
     t: typing.Any = cls
     for i, part in enumerate(path):
         t = _unwrap(t)

@@ -87,9 +87,8 @@ def test_interrupted_and_resumed_run_equals_an_uninterrupted_one(fho_root, tmp_p
     a, b = weights(straight / "checkpoints" / "000006"), weights(interrupted / "checkpoints" / "000006")
     assert a.keys() == b.keys()
     assert all(torch.equal(a[k], b[k]) for k in a), [k for k in a if not torch.equal(a[k], b[k])][:5]
-    assert not all(
-        torch.equal(a[k], weights(straight / "checkpoints" / "000003")[k]) for k in a
-    )  # it trained
+    # it trained
+    assert not all(torch.equal(a[k], weights(straight / "checkpoints" / "000003")[k]) for k in a)
     state = json.loads((interrupted / "checkpoints" / "000006" / "training_state.json").read_text())
     assert state["step"] == 6 and "sigmas" in state
 

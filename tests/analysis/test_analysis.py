@@ -301,11 +301,18 @@ def test_cli_writes_figures_tables_and_points(tmp_path):
     root = _tiny_lerobot_dataset(tmp_path / "ds", episodes=3)
     out = tmp_path / "analysis"
     cmd = [
-        sys.executable, "-m", "lerobot_tfd.analysis.run",
-        "--encoders=[r3m-resnet18, mvp-vits16]", "--labels=[r3m, mvp]", "--image_size=32",
-        "--source=dataset", f"--dataset.root={root}", "--cam.scenes=2", "--n_boot=200",
+        sys.executable,
+        "-m",
+        "lerobot_tfd.analysis.run",
+        "--encoders=[r3m-resnet18, mvp-vits16]",
+        "--labels=[r3m, mvp]",
+        "--image_size=32",
+        "--source=dataset",
+        f"--dataset.root={root}",
+        "--cam.scenes=2",
+        "--n_boot=200",
         f"--output_dir={out}",
-    ]  # fmt: skip
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO_ROOT, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     for name in ("gradcam.png", "tsne.png", "tsne_points.csv", "metrics.json", "metrics.md"):

@@ -32,8 +32,8 @@ def _frame_numbers(sample: dict) -> list[int]:
 @pytest.mark.parametrize("source", ["jpeg", "video"])
 @pytest.mark.parametrize("split", ["train", "val"])
 def test_frames_come_from_the_right_source_frames(root, source, split):
-    """Every frame shows the frame `meta.sampled_frames` names -- SCOD samples from the baselines' JPEG folders
-    too, whose gaps are filled with the nearest annotated frame (meta says which one was shown)."""
+    """Every frame shows the frame `meta.sampled_frames` names -- SCOD samples from the baselines' JPEG
+    folders too, whose gaps are filled with the nearest annotated frame (meta says which one was shown)."""
     ds = FHODataset(root, split, num_frames=8, image_size=32, source=source, flip=False)
     assert ds.store.kind == source
     for i in range(len(ds)):
@@ -178,7 +178,8 @@ def test_bad_scod_boxes_are_named(tmp_path):
     # with skip_bad both clips are skipped and counted; an empty split is still an error, with the counts
     with pytest.raises(
         ValueError,
-        match=r"split 'train' is empty .*0 annotation rows .* kept, skipped: 1 zero-size box, 1 box outside image",
+        match=r"split 'train' is empty .*0 annotation rows .* kept, skipped: 1 zero-size box, "
+        r"1 box outside image",
     ):
         FHODataset(tmp_path, "train", num_frames=4, image_size=32, tasks=("scod",), skip_bad=True)
 
@@ -218,7 +219,8 @@ def test_missing_or_unreadable_frames_are_named(tmp_path):
     (tmp_path / "full_scale" / "video_pos0_train.mp4").unlink()
     with pytest.raises(
         FrameReadError,
-        match=r"^clip pos0_train: video video_pos0_train not found: looked for .*full_scale/video_pos0_train.mp4",
+        match=r"^clip pos0_train: video video_pos0_train not found: looked for "
+        r".*full_scale/video_pos0_train.mp4",
     ):
         ds[0]
     (tmp_path / "full_scale" / "video_pos1_train.mp4").write_bytes(b"\x00" * 100)
@@ -242,7 +244,7 @@ def test_missing_or_unreadable_frames_are_named(tmp_path):
 
 
 def test_an_existing_clip_file_that_cannot_be_used_says_why(tmp_path):
-    """`clips/<clip_uid>.mp4` exists but the row has no `clip_start_frame`: the error says so, naming the clip."""
+    """`clips/<clip_uid>.mp4` exists but the row has no `clip_start_frame`: the error says so, naming it."""
     rows = write_fixture(
         tmp_path, "train", fmt="video", n_pos=1, n_neg=0, with_scod=False, include_real_row=False
     )
@@ -253,8 +255,8 @@ def test_an_existing_clip_file_that_cannot_be_used_says_why(tmp_path):
     ds = FHODataset(tmp_path, "train", num_frames=4, image_size=32, source="video", tasks=("oscc",))
     with pytest.raises(
         FrameReadError,
-        match=r"^clip pos0_train: video video_pos0_train not found: .*; .*clips/theclip.mp4 exists but was not "
-        r"used: the annotation row has no `clip_start_frame`",
+        match=r"^clip pos0_train: video video_pos0_train not found: .*; .*clips/theclip.mp4 exists but was "
+        r"not used: the annotation row has no `clip_start_frame`",
     ):
         ds[0]
     write_annotations(tmp_path, "oscc-pnr", "train", [dict(row, clip_uid="theclip", clip_start_frame=0)])
@@ -263,7 +265,7 @@ def test_an_existing_clip_file_that_cannot_be_used_says_why(tmp_path):
 
 
 def test_scod_sample_ids_are_unique_and_reports_name_their_unit(tmp_path):
-    """Two annotation rows of the same clip give distinct sample ids; the parse report counts rows, and says so."""
+    """Two annotation rows of one clip give distinct sample ids; the parse report counts rows, and says so."""
     rows = write_fixture(tmp_path, "train", fmt="jpeg", n_pos=1, n_neg=0, include_real_row=False)
     scod = rows["scod"]
     write_annotations(tmp_path, "scod", "train", [scod[0], dict(scod[1], clip_uid=scod[0]["clip_uid"])])

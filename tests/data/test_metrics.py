@@ -186,11 +186,8 @@ def _batch_and_outputs():
     boxes[0, :2] = torch.tensor([hand_box, obj_box])
     box_labels[0, :2] = torch.tensor([HAND, OBJECT])
     box_mask[0, :2] = True
-    boxes[1, 0], box_labels[1, 0], box_mask[1, 0] = (
-        torch.tensor(BOX),
-        OBJECT,
-        True,
-    )  # sample 1: scod_mask False
+    # sample 1: scod_mask False
+    boxes[1, 0], box_labels[1, 0], box_mask[1, 0] = torch.tensor(BOX), OBJECT, True
     # sample 2: an annotated frame with no boxes
     scod_logits = torch.tensor(
         [

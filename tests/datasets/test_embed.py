@@ -126,9 +126,8 @@ def test_training_from_embeddings_equals_training_from_images_with_the_cache(dem
     fills on the first pass), to float tolerance -- and the two policies then act alike on the same frames."""
     from_images, image_policy = _train("local/drawer", demos, str(encoder_dir))
     from_embeddings, emb_policy = _train("local/drawer_emb", embedded, str(encoder_dir))
-    assert (
-        image_policy.cache.hits > 0 and len(from_images) == len(from_embeddings) == 30
-    )  # 23 batches an epoch
+    # 23 batches an epoch
+    assert image_policy.cache.hits > 0 and len(from_images) == len(from_embeddings) == 30
     assert from_embeddings == pytest.approx(from_images, rel=1e-4, abs=1e-6)
     assert emb_policy.config.embedding_keys == {"observation.image": "observation.embeddings.image"}
     assert set(emb_policy.config.input_features) == set(image_policy.config.input_features)

@@ -1,4 +1,4 @@
-"""The Fanuc RLDS converter: real TFDS serialization in, LeRobotDataset v3 out, action derivation, named errors."""
+"""The Fanuc RLDS converter: real TFDS records in, LeRobotDataset v3 out, action derivation, named errors."""
 
 from __future__ import annotations
 
@@ -88,13 +88,11 @@ def test_action_derivation_on_a_hand_made_trajectory():
     )
     target, source = joint_velocity_target(state, "auto")
     assert source == "differenced"  # recorded velocities are all zero
-    np.testing.assert_allclose(
-        target[:, 0], [1.0, 2.0, 0.0, 0.0], atol=1e-6
-    )  # (q[t+1]-q[t]) * 10 Hz, 0 at the end
+    # (q[t+1]-q[t]) * 10 Hz, 0 at the end
+    np.testing.assert_allclose(target[:, 0], [1.0, 2.0, 0.0, 0.0], atol=1e-6)
     np.testing.assert_array_equal(gripper_command(state), [1, 0, 0, 0])  # the next step's gripper status
-    state[:, 7:13] = np.array([[1.0], [2.0], [0.0], [0.0]]) * np.ones(
-        6
-    )  # velocities that agree with the angles
+    # velocities that agree with the angles
+    state[:, 7:13] = np.array([[1.0], [2.0], [0.0], [0.0]]) * np.ones(6)
     assert joint_velocity_target(state, "auto")[1] == "recorded"
     state[:, 7:13] = -5.0  # velocities that contradict the angles
     assert joint_velocity_target(state, "auto")[1] == "differenced"
@@ -260,9 +258,8 @@ def test_push_uses_our_card_and_the_version_tag(tmp_path, monkeypatch):
     from huggingface_hub import CommitInfo, HfApi, RepoCard
 
     calls = []
-    monkeypatch.setattr(
-        RepoCard, "validate", lambda self, *a, **k: None
-    )  # the Hub's card validation endpoint
+    # the Hub's card validation endpoint
+    monkeypatch.setattr(RepoCard, "validate", lambda self, *a, **k: None)
 
     def commit(*a, **k):
         return CommitInfo(
@@ -325,9 +322,8 @@ def test_push_uses_our_card_and_the_version_tag(tmp_path, monkeypatch):
     folder = next(c[1] for c in calls if c[0] == "upload_folder")
     assert "meta/info.json" in folder and any(f.startswith("data/") for f in folder)
     readmes = [c[2] for c in calls if c[0] == "upload_file" and c[1] == "README.md"]
-    assert (
-        readmes and "FANUC LRMate 200iD/7L" in readmes[-1] and "| episodes | 3 |" in readmes[-1]
-    )  # ours, last
+    # ours, last
+    assert readmes and "FANUC LRMate 200iD/7L" in readmes[-1] and "| episodes | 3 |" in readmes[-1]
 
 
 @pytest.mark.slow

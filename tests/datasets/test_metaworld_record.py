@@ -65,9 +65,8 @@ def test_renderer_and_states_match_lerobots_env():
     for frame in frames:
         assert frame["exact_equal"]  # 'lerobot' quality: pixel for pixel LeRobot's image, same orientation
         assert frame["state_equal"]  # same seeding, same physics, same agent_pos
-        assert (
-            frame["fast_mad"] < 15 < frame["unflipped_mad"]
-        )  # 'fast' only loses shadows; a wrong flip shows
+        # 'fast' only loses shadows; a wrong flip shows
+        assert frame["fast_mad"] < 15 < frame["unflipped_mad"]
 
 
 @pytest.fixture(scope="module")

@@ -55,10 +55,8 @@ def test_layouts_dtypes_and_sizes_agree(r18):
 
 def test_preprocessing_resizes_to_the_backbones_recipe():
     enc = TFDEncoder.from_backbone("r3m-resnet18")
-    assert (enc.preprocess.resize_size, enc.preprocess.crop_size) == (
-        256,
-        224,
-    )  # R3M: Resize(256), CenterCrop(224)
+    # R3M: Resize(256), CenterCrop(224)
+    assert (enc.preprocess.resize_size, enc.preprocess.crop_size) == (256, 224)
     ego = TFDEncoder.from_backbone("egovlp-timesformer", image_size=64, num_frames=2)
     assert (ego.preprocess.resize_size, ego.preprocess.crop_size) == (73, 73)  # 256/256/224 scaled to 64
     # A centre crop keeps the middle: an image whose border alone is bright normalises like a dark one.

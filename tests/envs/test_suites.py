@@ -1,4 +1,5 @@
-"""The env plugins: gymnasium's checker, R3M's success rules, named errors, Minari demos, and real lerobot-eval runs."""
+"""The env plugins: gymnasium's checker, R3M's success rules, named errors, Minari demos and real
+lerobot-eval runs."""
 
 from __future__ import annotations
 
@@ -151,8 +152,11 @@ def suites_create_envs():
 
 
 def test_public_check_validates_a_task_and_a_view_of_each_suite():
-    for suite, task, view in (("metaworld", "drawer-open-v3", "top"), ("kitchen", "light_on", "right"),
-                              ("adroit", "pen", "view_4")):  # fmt: skip
+    for suite, task, view in (
+        ("metaworld", "drawer-open-v3", "top"),
+        ("kitchen", "light_on", "right"),
+        ("adroit", "pen", "view_4"),
+    ):
         suites.check(suite, task, view)
     with pytest.raises(ValueError, match=r"Unknown Franka Kitchen task 'light_of'.*Did you mean light_on"):
         suites.check("kitchen", "light_of", "left")
@@ -166,7 +170,7 @@ def test_public_check_validates_a_task_and_a_view_of_each_suite():
         suites.check("libero", "x", "y")
 
 
-# ------------------------------------------------------------------------------------------------- Minari demos
+# ----------------------------------------------------------------------------------------------- Minari demos
 @pytest.fixture(scope="module")
 def minari_root(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("minari")
@@ -250,7 +254,7 @@ def test_minari_errors(minari_root, tmp_path, monkeypatch):
         )
 
 
-# ------------------------------------------------------------------------------------------------- lerobot-eval
+# ----------------------------------------------------------------------------------------------- lerobot-eval
 @pytest.mark.lerobot_compat
 @pytest.mark.parametrize(
     "env_type, task, camera, proprio, trained_on, mismatch",
