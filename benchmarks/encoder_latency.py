@@ -103,7 +103,7 @@ def measure(name: str, repeats: int, warmup: int) -> dict:
 
 
 def context(repeats: int) -> None:
-    """TFDEncoder latency of the ImageNet EfficientNet-Lite0 base and r3m-resnet18 at 112 and 224, interleaved."""
+    """TFDEncoder latency, interleaved: ImageNet EfficientNet-Lite0 (the base), r3m-resnet18 at 112 / 224."""
     names = ("r3m-resnet18", "imagenet-efficientnet-lite0")
     calls = {}
     for name in names:
@@ -141,7 +141,8 @@ def main() -> None:
     random.seed(0)
     print(f"torch {torch.__version__}, {args.threads} threads, batch 1, median of interleaved calls")
     print(
-        f"{'backbone':<30}{'size':>5}{'bare ms':>10}{'TFDEnc ms':>11}{'ratio':>8}  {'480px ms':>9}{'ratio':>7}  target"
+        f"{'backbone':<30}{'size':>5}{'bare ms':>10}{'TFDEnc ms':>11}{'ratio':>8}  "
+        f"{'480px ms':>9}{'ratio':>7}  target"
     )
     rows = []
     for name in args.backbones:
@@ -153,12 +154,13 @@ def main() -> None:
         rows.append(row)
         ok = "ok" if row["ratio"] <= TARGET else "MISSED"
         print(
-            f"{row['name']:<30}{row['size']:>5}{row['bare_ms']:>10.2f}{row['enc_ms']:>11.2f}{row['ratio']:>8.3f}"
-            f"  {row['big_ms']:>9.2f}{row['ratio_big']:>7.3f}  <= {TARGET} {ok}"
+            f"{row['name']:<30}{row['size']:>5}{row['bare_ms']:>10.2f}{row['enc_ms']:>11.2f}"
+            f"{row['ratio']:>8.3f}  {row['big_ms']:>9.2f}{row['ratio_big']:>7.3f}  <= {TARGET} {ok}"
         )
     worst = max(r["ratio"] for r in rows)
     print(
-        f"worst ratio at native size: {worst:.3f} (target <= {TARGET}: {'met' if worst <= TARGET else 'MISSED'})"
+        f"worst ratio at native size: {worst:.3f} (target <= {TARGET}: "
+        f"{'met' if worst <= TARGET else 'MISSED'})"
     )
     if args.context:
         context(args.repeats or 30)

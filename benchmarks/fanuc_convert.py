@@ -3,9 +3,9 @@
     PYTHONPATH=. .venv/bin/python benchmarks/fanuc_convert.py [--steps 60] [--video true]
 
 Inputs are written in the release's layout (its features.json and dataset_info.json, TFRecord shards of
-flattened Examples with 224x224 PNG main and wrist images). Each conversion runs in a fresh process, so its peak
-resident memory is its own. The converter streams one episode at a time: peak memory must not grow with the
-number of episodes (compare the two rows).
+flattened Examples with 224x224 PNG main and wrist images). Each conversion runs in a fresh process, so its
+peak resident memory is its own. The converter streams one episode at a time: peak memory must not grow with
+the number of episodes (compare the two rows).
 """
 
 from __future__ import annotations
@@ -68,7 +68,8 @@ def main() -> None:
     growth = rows[-1]["peak_mib"] / rows[0]["peak_mib"]
     print(
         f"peak memory {rows[-1]['episodes']} vs {rows[0]['episodes']} episodes: x{growth:.2f} "
-        f"({'flat' if growth < 1.15 else 'GROWS'}; the input grew x{rows[-1]['episodes'] / rows[0]['episodes']:.0f})"
+        f"({'flat' if growth < 1.15 else 'GROWS'}; the input grew "
+        f"x{rows[-1]['episodes'] / rows[0]['episodes']:.0f})"
     )
 
 

@@ -167,9 +167,9 @@ def main() -> None:
     r = render_speed(args.frames)
     ratio = r["ours_fps"] / r["lerobot_fps"]
     print(
-        f"render: simulated FHO {r['ours_fps']:.1f} frames/s ({r['ours_size']}px, fast) vs LeRobot MetaWorld env "
-        f"{r['lerobot_fps']:.1f} frames/s ({r['lerobot_size']}px, defaults) -> {ratio:.1f}x "
-        f"(target >= 4x: {'met' if ratio >= 4 else 'MISSED'})"
+        f"render: simulated FHO {r['ours_fps']:.1f} frames/s ({r['ours_size']}px, fast) vs LeRobot MetaWorld "
+        f"env {r['lerobot_fps']:.1f} frames/s ({r['lerobot_size']}px, defaults) -> {ratio:.1f}x (target >= "
+        f"4x: {'met' if ratio >= 4 else 'MISSED'})"
     )
     root = args.root or make_data(Path(tempfile.mkdtemp(prefix="fho_bench_")) / "fho")
     for source in ("video", "jpeg"):
@@ -179,8 +179,8 @@ def main() -> None:
         k = keep_ahead(root, source, args.steps)
         share = k["mean_wait_ms"] / k["step_ms"]
         print(
-            f"2-worker DataLoader + r3m-resnet18 TFD step ({source}): step {k['step_ms']:.0f} ms, wait for data "
-            f"median {k['wait_ms']:.1f} ms / mean {k['mean_wait_ms']:.1f} ms ({share:.1%} of a step) -> "
+            f"2-worker DataLoader + r3m-resnet18 TFD step ({source}): step {k['step_ms']:.0f} ms, wait for "
+            f"data median {k['wait_ms']:.1f} ms / mean {k['mean_wait_ms']:.1f} ms ({share:.1%} of a step) -> "
             f"{'keeps ahead' if share < 0.1 else 'does NOT keep ahead'}"
         )
 

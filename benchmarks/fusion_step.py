@@ -67,7 +67,7 @@ class LinearHead(nn.Module):
         return self.head(self.encoder.encode_clips(frames).frame_global.mean(1))
 
 
-def build(variant: str, backbone: str, size: int, device: str, encoder: TFDEncoder | None = None):  # noqa: ANN201
+def build(variant: str, backbone: str, size: int, device: str, encoder: TFDEncoder | None = None):
     encoder = encoder or TFDEncoder.from_backbone(backbone, image_size=size)
     if variant == "tfd":
         model = TFDModel(encoder, FusionConfig(num_frames=T)).to(device).train()
