@@ -1,4 +1,4 @@
-"""Shared test set-up: headless MuJoCo, deterministic torch, and fixtures that lay files out in real formats."""
+"""Shared test set-up: headless MuJoCo, deterministic torch, fixtures that lay files out in real formats."""
 
 from __future__ import annotations
 
