@@ -30,6 +30,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from lerobot_tfd.errors import UserInputError
+
 logger = logging.getLogger(__name__)
 
 _SIDE = re.compile(r"^\.(?P<name>.+)\.(?P<kind>tmp|old)-(?P<pid>\d+)$")
@@ -190,7 +192,7 @@ def check_not_source(
 ) -> None:
     """Refuse to write `output` where it would replace or sit inside one of its `sources` -- or hold one --,
     whatever `--overwrite` says: `{option: path}` of each source the writer reads (None: not given). A
-    `ValueError` names both paths and the option to change (`option`, e.g. `--out_root`)."""
+    `UserInputError` names both paths and the option to change (`option`, e.g. `--out_root`)."""
     out = Path(output).expanduser().resolve()
     for name, source in sources.items():
         if source is None:
@@ -204,7 +206,7 @@ def check_not_source(
             relation = "contains"
         else:
             continue
-        raise ValueError(
+        raise UserInputError(
             f"{what} {out} {relation} the source {src} ({name}): writing it would replace what is being "
             f"read, whatever --overwrite says; choose another {option}"
         )
@@ -265,10 +267,10 @@ def unfinished(final: str | Path) -> Path | None:
 def check_same_settings(
     saved: Mapping[str, Any], now: Mapping[str, Any], keys: Iterable[str], *, what: str
 ) -> None:
-    """Raise a `ValueError` naming every key of `keys` whose value differs between the saved settings of a run
-    and the current ones:
+    """Raise a `UserInputError` naming every key of `keys` whose value differs between the saved settings of a
+    run and the current ones:
     `cannot resume <what>: settings differ from the interrupted run (k: saved a, now b)`."""
     differ = [k for k in keys if saved.get(k) != now.get(k)]
     if differ:
         diff = "; ".join(f"{k}: saved {saved.get(k)!r}, now {now.get(k)!r}" for k in differ)
-        raise ValueError(f"cannot resume {what}: settings differ from the interrupted run ({diff})")
+        raise UserInputError(f"cannot resume {what}: settings differ from the interrupted run ({diff})")

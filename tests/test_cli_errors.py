@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import importlib
 import os
+import shutil
 import subprocess
 import sys
 from collections.abc import Callable
@@ -220,3 +221,58 @@ def test_a_real_command_prints_the_reason_of_a_config_error_on_stderr_and_exits_
         "self.steps=5"
     )
     assert "Traceback" not in proc.stderr and not list(tmp_path.iterdir())
+
+
+def _dataset_root(tmp: Path) -> Path:
+    """A folder that looks like a LeRobotDataset to a writer's first checks (`meta/info.json`)."""
+    root = tmp / "source"
+    (root / "meta").mkdir(parents=True)
+    (root / "meta" / "info.json").write_text("{}")
+    return root
+
+
+def _fanuc_copy(tmp: Path) -> Path:
+    copy = tmp / "source"
+    shutil.copytree(REAL_FIXTURE, copy)
+    return copy
+
+
+# (command, the source it reads, argv writing over that source whatever --overwrite says)
+OVER_SOURCE = [
+    (
+        "lerobot-tfd-embed",
+        _dataset_root,
+        lambda src: [f"--root={src}", f"--out_root={src}", "--overwrite=true"],
+    ),
+    (
+        "lerobot-tfd-embed",
+        _dataset_root,
+        lambda src: [f"--root={src}", f"--out_root={src.parent}", "--overwrite=true"],
+    ),
+    ("lerobot-tfd-fanuc", _fanuc_copy, lambda src: [f"--src={src}", f"--root={src}", "--overwrite=true"]),
+    (
+        "lerobot-tfd-fanuc",
+        _fanuc_copy,
+        lambda src: [f"--src={src}", f"--root={src / 'out'}", "--overwrite=true"],
+    ),
+    (
+        "lerobot-tfd-analyze",
+        _dataset_root,
+        lambda src: ["--source=dataset", f"--dataset.root={src}", f"--output_dir={src}", "--overwrite=true"],
+    ),
+]
+
+
+@pytest.mark.parametrize(
+    ("prog", "make_source", "argv"), OVER_SOURCE, ids=[f"{c[0]}-{i}" for i, c in enumerate(OVER_SOURCE)]
+)
+def test_no_writer_writes_over_its_source(prog, make_source, argv, tmp_path, monkeypatch):
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    source = make_source(tmp_path)
+    before = {p: p.read_bytes() for p in source.rglob("*") if p.is_file()}
+    monkeypatch.setattr(sys, "argv", [prog, *argv(source)])
+    with pytest.raises(SystemExit) as exited:
+        importlib.import_module(MODULES[prog]).main()
+    message = str(exited.value.code)
+    assert message.startswith(f"{prog}: ") and "whatever --overwrite says; choose another" in message, message
+    assert {p: p.read_bytes() for p in source.rglob("*") if p.is_file()} == before

@@ -173,7 +173,7 @@ def _torchrun(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
     cmd = [
         str(Path(sys.executable).parent / "torchrun"),
         "--nproc_per_node=2",
-        "--master_port=29533",
+        "--standalone",  # a free port of its own: another test may run torchrun at the same time
         "-m",
         "lerobot_tfd.train",
         *args,

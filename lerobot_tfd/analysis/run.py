@@ -37,7 +37,13 @@ from lerobot_tfd.analysis.sources import (
 )
 from lerobot_tfd.cli import run_cli
 from lerobot_tfd.encoders import BACKBONES, load_encoder, locate_encoder
-from lerobot_tfd.rundir import atomic_file, atomic_write_json, atomic_write_text, check_writable
+from lerobot_tfd.rundir import (
+    atomic_file,
+    atomic_write_json,
+    atomic_write_text,
+    check_not_source,
+    check_writable,
+)
 
 logger = logging.getLogger("lerobot_tfd.analysis")
 
@@ -273,6 +279,8 @@ def run_analysis(cfg: AnalyzeConfig) -> dict:
         raise FileExistsError(
             f"{out} already holds an analysis (metrics.json); pass --overwrite=true to replace it"
         )
+    sources = {"--fho.root": cfg.fho.root, "--dataset.root": cfg.dataset.root}
+    check_not_source(out, sources, what="analysis output", option="--output_dir")
     check_writable(
         out,
         overwrite=cfg.overwrite,

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lerobot_tfd.datasets.writing import check_local_root
 from lerobot_tfd.errors import UserInputError
 
 logger = logging.getLogger(__name__)
@@ -256,6 +257,8 @@ def lerobot_frames(
 
     if repo_id is None and root is None:
         raise AnalysisInputError("give `dataset.repo_id` or `dataset.root` for the LeRobotDataset source")
+    if root is not None:
+        root = check_local_root(root, "--dataset.root")
     ds = LeRobotDataset(repo_id or Path(root).name, root=root, episodes=episodes)
     features = ds.meta.features
     cameras = [k for k, f in features.items() if f["dtype"] in ("image", "video")]

@@ -50,7 +50,7 @@ from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 from lerobot_tfd.cli import run_cli
-from lerobot_tfd.datasets.writing import atomic_dataset_dir
+from lerobot_tfd.datasets.writing import atomic_dataset_dir, check_local_root
 from lerobot_tfd.encoders import MissingWeightsError, TFDEncoder, load_encoder
 from lerobot_tfd.encoders.tfd_encoder import RANDOM_WEIGHTS
 from lerobot_tfd.envs import views
@@ -131,15 +131,7 @@ def output_root(cfg: EmbedConfig) -> Path:
     whatever `--overwrite` says), and so is a `--root` that does not exist or holds no dataset -- a missing
     local root, which LeRobot would otherwise look for on the Hub."""
     if cfg.root is not None:
-        source = Path(cfg.root).expanduser()
-        if not source.is_dir():
-            raise FileNotFoundError(
-                f"--root {source} does not exist: a missing local root (give the folder of a LeRobotDataset, "
-                f"or leave --root out to read {cfg.repo_id} from LeRobot's cache, {HF_LEROBOT_HOME})"
-            )
-        if not (source / "meta" / "info.json").is_file():
-            raise FileNotFoundError(f"--root {source} holds no LeRobotDataset (no meta/info.json)")
-        option = "--root"
+        source, option = check_local_root(cfg.root, "--root"), "--root"
     else:
         source, option = HF_LEROBOT_HOME / cfg.repo_id, "--repo_id (in LeRobot's cache)"
     if cfg.out_root is not None:

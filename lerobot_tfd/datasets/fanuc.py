@@ -45,6 +45,7 @@ from lerobot_tfd.cli import run_cli
 from lerobot_tfd.datasets.tfrecord import TFRecordError, parse_example, read_records
 from lerobot_tfd.datasets.writing import atomic_dataset_dir, mark_in_progress
 from lerobot_tfd.errors import UserInputError
+from lerobot_tfd.rundir import check_not_source
 
 logger = logging.getLogger(__name__)
 
@@ -345,6 +346,7 @@ def convert(cfg: FanucConfig) -> tuple[Path, ConversionReport]:
 
     builder = read_builder(cfg.src)
     root = Path(cfg.root).expanduser() if cfg.root else HF_LEROBOT_HOME / cfg.repo_id
+    check_not_source(root, {"--src": builder.path}, what="dataset output", option="--root")
     report = ConversionReport()
     total = sum(int(n) for s in builder.info["splits"] if s["name"] == "train" for n in s["shardLengths"])
     wanted = set(cfg.episodes) if cfg.episodes is not None else None

@@ -14,9 +14,14 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from lerobot_tfd.errors import UserInputError
 from lerobot_tfd.rundir import atomic_dir, atomic_write_json, unfinished
 
 MARKER = "WRITING_IN_PROGRESS.json"
+
+
+class UnfinishedDatasetError(UserInputError, RuntimeError):
+    """A dataset an interrupted run left unfinished (its marker, or only a temporary folder, is there)."""
 
 
 @contextmanager
@@ -48,9 +53,22 @@ def check_complete(root: str | Path) -> Path:
     """`root` as a Path if it holds a finished dataset; a clear error if it is missing or unfinished."""
     root = Path(root).expanduser()
     if (root / MARKER).exists() or (not root.exists() and unfinished(root.resolve()) is not None):
-        raise RuntimeError(
+        raise UnfinishedDatasetError(
             f"dataset {root} was not finished (an interrupted run); record or convert it again"
         )
     if not (root / "meta" / "info.json").is_file():
         raise FileNotFoundError(f"{root} holds no LeRobotDataset (no meta/info.json)")
     return root
+
+
+def check_local_root(root: str | Path, option: str = "--root") -> Path:
+    """A local dataset root given as `option`, as a Path, checked before LeRobot reads it: a missing folder is
+    named as a missing local root (LeRobotDataset would otherwise go to the Hub for it), a folder without a
+    finished LeRobotDataset as such (`check_complete`)."""
+    path = Path(root).expanduser()
+    if not path.is_dir():
+        raise FileNotFoundError(
+            f"{option} {path} does not exist: a missing local root (give the folder of a LeRobotDataset, or "
+            "leave it out to read the dataset by its repo id from LeRobot's cache)"
+        )
+    return check_complete(path)
