@@ -25,21 +25,21 @@ from lerobot_tfd.encoders import (
 SMALL = 64  # a size every family takes (multiple of the ViT patch)
 
 
-def _check_features(encoder: TFDEncoder, size: int, frames: int) -> None:
+def _check_features(encoder: TFDEncoder, size: int, frames: int, batch: int = 2) -> None:
     spec = get_backbone_spec(encoder.backbone_name)
     d = spec.embed_dim
     h, w = encoder.grid_size
-    clips = torch.randint(0, 256, (2, frames, 3, size, size), dtype=torch.uint8)
+    clips = torch.randint(0, 256, (batch, frames, 3, size, size), dtype=torch.uint8)
     with torch.no_grad():
         feats = encoder.encode_clips(clips)
         emb = encoder(clips[:, 0])
         glob, dense = encoder.encode_frames(clips[:, 0])
     assert encoder.embed_dim == d
-    assert feats.frame_global.shape == (2, frames, d)
-    assert feats.dense.shape == (2, frames, h * w, d)
-    assert feats.clip_global.shape == (2, d)
+    assert feats.frame_global.shape == (batch, frames, d)
+    assert feats.dense.shape == (batch, frames, h * w, d)
+    assert feats.clip_global.shape == (batch, d)
     assert feats.grid == (h, w)
-    assert emb.shape == (2, d) and glob.shape == (2, d) and dense.shape == (2, h * w, d)
+    assert emb.shape == (batch, d) and glob.shape == (batch, d) and dense.shape == (batch, h * w, d)
     assert torch.isfinite(feats.dense).all() and torch.isfinite(emb).all()
     info = encoder.backbone.feature_info
     assert info[0]["num_chs"] == d and encoder.backbone.num_features == d
@@ -59,7 +59,8 @@ def test_shapes_at_standard_size(name):
     # R3M and EfficientNet-Lite: a side / 32 map rounded up (7, 8, 9 at 224, 240, 260); ViTs: side / 16
     reduction = encoder.backbone.feature_info[0]["reduction"]
     assert encoder.grid_size == (math.ceil(spec.input_size / reduction),) * 2
-    _check_features(encoder, spec.input_size, frames=2)
+    # one clip: the batch axis is checked at the small size; at 224-256 px a ViT-L pass costs seconds here
+    _check_features(encoder, spec.input_size, frames=2, batch=1)
 
 
 def test_names_and_widths_are_the_papers():
