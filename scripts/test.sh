@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The README's test command: set the machine up (scripts/setup.sh), then run the whole test suite.
-# Extra arguments go to pytest, e.g. `scripts/test.sh -m "not slow"` for the fast set.
+# Extra arguments go to pytest, e.g. `scripts/test.sh -m "not slow"` for the fast set; TEST_WORKERS=1 for one
+# process instead of two workers.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -8,7 +9,13 @@ export MUJOCO_GL="${MUJOCO_GL:-osmesa}" PYOPENGL_PLATFORM="${PYOPENGL_PLATFORM:-
 set +e
 .venv/bin/python -m ruff check lerobot_tfd tests benchmarks
 lint=$?
-.venv/bin/python -m pytest "$@"
+# Two workers (pytest-xdist), each with one of this machine's two cores (tests/conftest.py), test files handed
+# out whole with the end-to-end ones first: the suite's wall time nearly halves (README, "Tests").
+# TEST_WORKERS=1 runs everything in this process.
+workers="${TEST_WORKERS:-2}"
+dist=()
+[ "$workers" -gt 1 ] && dist=(-n "$workers" --dist loadfile)
+.venv/bin/python -m pytest "${dist[@]}" "$@"
 rc=$?
 set -e
 if [ "$rc" -eq 5 ]; then

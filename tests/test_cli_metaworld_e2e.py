@@ -99,6 +99,7 @@ def test_record_train_reload_eval(tmp_path):
             "--env.task=drawer-open-v3",
             "--eval.n_episodes=1",
             "--eval.batch_size=1",
+            "--eval.use_async_envs=false",
             *(["--eval.max_episode_steps=100"] if LEROBOT_07 else []),
             f"--output_dir={eval_dir}",
         ],

@@ -29,7 +29,7 @@ def _demo(*args: str, timeout: int = 1200) -> subprocess.CompletedProcess:
 
 
 @pytest.mark.slow
-def test_tiny_demo_end_to_end(tmp_path):
+def test_tiny_demo_end_to_end(tmp_path, capsys):
     out = tmp_path / "demo"
     proc = _demo(f"--output_dir={out}", "--budget=tiny")
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -94,15 +94,16 @@ def test_tiny_demo_end_to_end(tmp_path):
     assert tfd["tfd_fine_tuned"] and tfd["tfd_tasks"] == "all" and tfd["tfd_base_encoder"] == base["backbone"]
     assert "from the weights of `efficientnet-lite0-57934424.pth`, then fine-tuned with the Task Fusion" in md
 
-    # --resume with the same settings keeps every finished step and rewrites the report
-    again = _demo(f"--output_dir={out}", "--budget=tiny", "--resume=true")
-    assert again.returncode == 0, again.stderr[-3000:]
-    assert again.stdout.count("done earlier, kept") == len(STEPS) - 1
+    # --resume with the same settings keeps every finished step and rewrites the report (in this process,
+    # as the CLI calls it: two CLI starts fewer; the CLI's own exit path is tested in test_cli_errors.py)
+    capsys.readouterr()
+    run_demo(DemoConfig(output_dir=str(out), budget="tiny", resume=True), echo=False)
+    assert capsys.readouterr().out.count("done earlier, kept") == len(STEPS) - 1
     assert json.loads((out / "report.json").read_text())["success"] == report["success"]
     # ... and refuses otherwise
-    refused = _demo(f"--output_dir={out}", "--budget=tiny")
-    assert refused.returncode != 0 and "holds a demo run already" in refused.stderr
-    with pytest.raises(DemoError, match="seed: saved 0, now 1"):  # in-process: one CLI start fewer
+    with pytest.raises(DemoError, match="holds a demo run already"):
+        run_demo(DemoConfig(output_dir=str(out), budget="tiny"), echo=False)
+    with pytest.raises(DemoError, match="seed: saved 0, now 1"):
         run_demo(DemoConfig(output_dir=str(out), budget="tiny", resume=True, seed=1), echo=False)
 
 

@@ -290,6 +290,7 @@ def test_lerobot_eval_runs_each_env_type(tmp_path, env_type, task, camera, propr
             f"--eval.batch_size={batch}",
             # MetaWorld's full 500-step horizon runs in test_benchmark; a short episode is enough here
             *(["--env.episode_length=100"] if env_type == "tfd_metaworld" else []),
+            "--eval.use_async_envs=false",  # no env worker processes to start: this checks the loop, not them
             f"--output_dir={tmp_path / 'eval'}",
         ],
         capture_output=True,
@@ -332,6 +333,7 @@ def test_a_policy_whose_camera_the_env_lacks_gets_lerobots_message_and_the_packa
         "--env.episode_length=5",
         "--eval.n_episodes=1",
         "--eval.batch_size=1",
+        "--eval.use_async_envs=false",
     ]
     out = subprocess.run([*args, f"--output_dir={tmp_path / 'a'}"], capture_output=True, text=True, env=env)
     assert out.returncode != 0

@@ -273,9 +273,9 @@ def test_bad_clips_are_named():
     ids=["resnet18-finetuned", "vits16-frozen", "timesformer-frozen"],
 )
 def test_tiny_model_overfits_one_batch(backbone, freeze):
-    """All three losses fall by more than 90 %. The ViT and TimeSformer runs freeze the encoder (the decoder
-    and adapters still have to fit) to keep the CPU time of the suite reasonable; ResNet-18 trains end to
-    end."""
+    """All three losses fall by more than 90 % within 100 steps (here after 20-28; the loop stops there). The
+    ViT and TimeSformer runs freeze the encoder (the decoder and adapters still have to fit) to keep the CPU
+    time of the suite reasonable; ResNet-18 trains end to end."""
     torch.manual_seed(0)
     enc = TFDEncoder.from_backbone(backbone, image_size=32, num_frames=T)
     if freeze:
@@ -288,12 +288,13 @@ def test_tiny_model_overfits_one_batch(backbone, freeze):
     first = None
     for _ in range(100):
         loss, terms = crit(model(batch["frames"], batch["keyframe"]), batch)
+        last = {k: float(v) for k, v in terms.items()}
+        first = first or last
+        if all(last[task] < 0.1 * first[task] for task in ("oscc", "pnr", "scod")):
+            break
         opt.zero_grad()
         loss.backward()
         opt.step()
-        if first is None:
-            first = {k: float(v) for k, v in terms.items()}
-    last = {k: float(v) for k, v in terms.items()}
     for task in ("oscc", "pnr", "scod"):
         assert last[task] < 0.1 * first[task], (task, first[task], last[task])
     model.eval()

@@ -156,6 +156,7 @@ def test_lerobot_eval_stops_on_another_view_with_view_mismatch_error(tmp_path):
             "--env.image_size=48",
             "--eval.n_episodes=1",
             "--eval.batch_size=1",
+            "--eval.use_async_envs=false",
             f"--output_dir={tmp_path / 'eval'}",
         ],
         capture_output=True,
