@@ -9,12 +9,13 @@ Every file that a resumed run or a reader parses is written through `atomic_file
 `atomic_write_json` / `atomic_symlink` over it), or inside an `atomic_dir`; nothing of the kind is written in
 place.
 
-`atomic_dir` writes into `.<name>.tmp-<pid>` next to the final place and swaps it in only once the body
-finished: an interrupted run (an exception, Ctrl-C, kill -9) leaves the previous output as it was, never half
-of each. The swap is two renames -- the old output to `.<name>.old-<pid>`, the new one into place -- and the
-old one is deleted last; a run killed between the two renames is repaired by the next one (the old output is
-put back). Temporary folders of processes that no longer run are removed when the next writer of the same
-output starts (their pid is in the name; a folder of a live process is left alone).
+`atomic_dir` writes into `.<name>.tmp-<host>-<pid>` next to the final place and swaps it in only once the
+body finished: an interrupted run (an exception, Ctrl-C, kill -9) leaves the previous output as it was, never
+half of each. The swap is two renames -- the old output to `.<name>.old-<host>-<pid>`, the new one into place
+-- and the old one is deleted last; a run killed between the two renames is repaired by the next one (the old
+output is put back). Temporary folders of processes that no longer run are removed when the next writer of the
+same output starts: their host and pid are in the name, so only a dead process *of this host* is cleaned up --
+on a filesystem shared by the nodes of a cluster, one node never deletes what another is writing.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import logging
 import os
 import re
 import shutil
+import socket
 from collections.abc import Iterable, Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
@@ -34,12 +36,23 @@ from lerobot_tfd.errors import UserInputError
 
 logger = logging.getLogger(__name__)
 
-_SIDE = re.compile(r"^\.(?P<name>.+)\.(?P<kind>tmp|old)-(?P<pid>\d+)$")
+# `.<name>.<kind>-<host>-<pid>`; names written before the host was in them (`.<name>.<kind>-<pid>`) are this
+# host's
+_SIDE = re.compile(r"^\.(?P<name>.+)\.(?P<kind>tmp|old)-(?:(?P<host>[A-Za-z0-9_-]+)-)?(?P<pid>\d+)$")
+
+
+def host_name() -> str:
+    """This machine's short host name, as temporary names and leases carry it (letters, digits, `_`, `-`)."""
+    return re.sub(r"[^A-Za-z0-9_-]", "_", socket.gethostname().split(".")[0]) or "localhost"
+
+
+def _side_name(final: Path, kind: str, pid: int | None) -> Path:
+    return final.with_name(f".{final.name}.{kind}-{host_name()}-{os.getpid() if pid is None else pid}")
 
 
 def tmp_path(final: Path, pid: int | None = None) -> Path:
-    """Where `atomic_dir` writes before `final` is replaced: `.<name>.tmp-<pid>` beside it."""
-    return final.with_name(f".{final.name}.tmp-{os.getpid() if pid is None else pid}")
+    """Where `atomic_dir` writes before `final` is replaced: `.<name>.tmp-<host>-<pid>` beside it."""
+    return _side_name(final, "tmp", pid)
 
 
 @contextmanager
@@ -86,7 +99,7 @@ def atomic_symlink(link: str | Path, target: str | Path) -> None:
 
 
 def _old_path(final: Path, pid: int | None = None) -> Path:
-    return final.with_name(f".{final.name}.old-{os.getpid() if pid is None else pid}")
+    return _side_name(final, "old", pid)
 
 
 def pid_alive(pid: int) -> bool:
@@ -101,16 +114,23 @@ def pid_alive(pid: int) -> bool:
 
 
 def side_folders(final: Path) -> list[tuple[Path, str, int]]:
-    """(path, `tmp` | `old`, pid) of every temporary or set-aside folder of `final`."""
+    """(path, `tmp` | `old`, pid) of every temporary or set-aside folder of `final` made on this host (those
+    of other hosts are theirs to clean)."""
     final = Path(final)
     if not final.parent.is_dir():
         return []
-    found = []
-    for entry in final.parent.iterdir():
+    return sorted(
+        side for side in _sides_in(final.parent) if _SIDE.match(side[0].name)["name"] == final.name
+    )
+
+
+def _sides_in(folder: Path) -> list[tuple[Path, str, int]]:
+    host, found = host_name(), []
+    for entry in folder.iterdir():
         match = _SIDE.match(entry.name)
-        if match and match["name"] == final.name:
+        if match and match["host"] in (None, host):
             found.append((entry, match["kind"], int(match["pid"])))
-    return sorted(found)
+    return found
 
 
 def clean_stale(final: Path) -> list[Path]:
@@ -125,12 +145,7 @@ def clean_stale_in(folder: Path) -> list[Path]:
     folder = Path(folder)
     if not folder.is_dir():
         return []
-    found = []
-    for entry in folder.iterdir():
-        match = _SIDE.match(entry.name)
-        if match:
-            found.append((entry, match["kind"], int(match["pid"])))
-    return _clean(sorted(found))
+    return _clean(sorted(_sides_in(folder)))
 
 
 def _clean(found: list[tuple[Path, str, int]]) -> list[Path]:

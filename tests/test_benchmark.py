@@ -12,8 +12,18 @@ import pytest
 import torch
 
 from lerobot_tfd import TFDEncoder
-from lerobot_tfd import benchmark as bench
-from lerobot_tfd.benchmark import BenchmarkConfig, EvalBudget, build_table, ci95, run_benchmark
+from lerobot_tfd.benchmark import (
+    BenchmarkConfig,
+    EvalBudget,
+    bc_run,
+    build_table,
+    ci95,
+    config,
+    evaluation,
+    report,
+    run_benchmark,
+    stages,
+)
 
 pytestmark = pytest.mark.slow
 
@@ -49,8 +59,7 @@ def _weights(run_dir: Path) -> dict:
 
 
 def test_runner_writes_table_curves_and_json_and_resumes_exactly(tmp_path, monkeypatch):
-    monkeypatch.setattr(bench, "EVAL_CHUNK", 1)  # one episode per saved chunk
-    real_eval = bench.eval_policy_all
+    real_eval = evaluation.eval_policy_all
     calls = {"n": 0, "kill_at": 5, "seeds": []}
 
     def interrupted(*args, **kwargs):
@@ -60,20 +69,20 @@ def test_runner_writes_table_curves_and_json_and_resumes_exactly(tmp_path, monke
             raise KeyboardInterrupt("simulated kill")
         return real_eval(*args, **kwargs)
 
-    monkeypatch.setattr(bench, "eval_policy_all", interrupted)
-    cfg = dict(eval=EvalBudget(n_episodes=1, final_n_episodes=3))
+    monkeypatch.setattr(evaluation, "eval_policy_all", interrupted)
+    cfg = dict(eval=EvalBudget(n_episodes=1, final_n_episodes=3, chunk=1))  # one episode per saved chunk
     # evaluations: base step 2 (1 call), step 4 (3 calls); tfd step 2 = call 5: killed after the first stretch
     with pytest.raises(KeyboardInterrupt):
         run_benchmark(tiny(tmp_path, **cfg))
     first_run = tmp_path / "bench" / "runs" / "base" / "drawer-open-v3" / "top" / "seed0"
     assert json.loads((first_run / "state.json").read_text())["done"]
-    monkeypatch.setattr(bench, "eval_policy_all", real_eval)
+    monkeypatch.setattr(evaluation, "eval_policy_all", real_eval)
     with pytest.raises(FileExistsError, match="--resume=true"):
         run_benchmark(tiny(tmp_path, **cfg))
     with pytest.raises(ValueError, match="steps: saved 4, now 6"):
         run_benchmark(tiny(tmp_path, steps=6, resume=True, **cfg))
     # resumed, and killed again in the middle of tfd's final evaluation (its second episode)
-    monkeypatch.setattr(bench, "eval_policy_all", interrupted)
+    monkeypatch.setattr(evaluation, "eval_policy_all", interrupted)
     calls.update(n=0, kill_at=3, seeds=[])
     with pytest.raises(KeyboardInterrupt):
         run_benchmark(tiny(tmp_path, resume=True, **cfg))
@@ -132,12 +141,13 @@ def test_policies_on_the_same_seeds_see_the_same_start_states(tmp_path, monkeypa
     monkeypatch.setattr(TFDMetaworldEnv, "reset", spy)
     current = {}
     cfg = tiny(tmp_path, eval=EvalBudget(n_episodes=2, batch_size=2), steps=1, eval_every=1)
-    env_cfg, envs = bench.make_eval_envs(cfg, "drawer-open-v3", "top")
+    env_cfg, envs = evaluation.make_eval_envs(cfg, "drawer-open-v3", "top")
     for arm in cfg.arms():
         current["label"] = arm.label
-        run = bench.build_or_resume(cfg, arm, _dataset(cfg), env_cfg, "cpu", tmp_path / arm.label)
-        info = bench.evaluate(cfg, run, envs, 2, cfg.eval_seed)
-        seeds, successes = bench.episode_outcomes(info, cfg.eval_seed, 2)  # LeRobot 0.6.1 reports no seeds
+        run = bc_run.build_or_resume(cfg, arm, _dataset(cfg), env_cfg, "cpu", tmp_path / arm.label)
+        info = evaluation.evaluate(cfg, run, envs, 2, cfg.eval_seed)
+        # LeRobot 0.6.1 reports no seeds
+        seeds, successes = evaluation.episode_outcomes(info, cfg.eval_seed, 2)
         assert seeds == [100_000, 100_001] and len(successes) == 2
     seeded = {label: [(s, p, x) for s, p, x in obs if s is not None] for label, obs in first.items()}
     assert [s for s, _, _ in seeded["base"]] == [s for s, _, _ in seeded["tfd"]] == [100_000, 100_001]
@@ -154,20 +164,20 @@ def test_episode_outcomes_refuse_missing_extra_or_reseeded_episodes():
         per_episode = [{"seed": s} for s in seeds] if seeds is not None else []
         return {"per_task": [{"metrics": {"successes": successes, "per_episode": per_episode}}]}
 
-    assert bench.episode_outcomes(info([1, 0, 1]), 7, 3) == ([7, 8, 9], [True, False, True])
-    assert bench.episode_outcomes(info([0, 1], [7, 8]), 7, 2) == ([7, 8], [False, True])
+    assert evaluation.episode_outcomes(info([1, 0, 1]), 7, 3) == ([7, 8, 9], [True, False, True])
+    assert evaluation.episode_outcomes(info([0, 1], [7, 8]), 7, 2) == ([7, 8], [False, True])
     with pytest.raises(RuntimeError, match="returned 2 episodes, expected 3 on env seeds 7..9"):
-        bench.episode_outcomes(info([1, 0]), 7, 3)
+        evaluation.episode_outcomes(info([1, 0]), 7, 3)
     with pytest.raises(RuntimeError, match="returned 3 episodes, expected 2"):
-        bench.episode_outcomes(info([1, 0, 1]), 7, 2)
+        evaluation.episode_outcomes(info([1, 0, 1]), 7, 2)
     with pytest.raises(UnpairedError, match="env seeds \\[8, 9\\]"):
-        bench.episode_outcomes(info([1, 0], [8, 9]), 7, 2)
+        evaluation.episode_outcomes(info([1, 0], [8, 9]), 7, 2)
 
 
 def _dataset(cfg: BenchmarkConfig):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    repo_id, root = bench.demo_dataset(cfg, "drawer-open-v3", "top")
+    repo_id, root = stages.demo_dataset(cfg, "drawer-open-v3", "top")
     return LeRobotDataset(repo_id, root=root, delta_timestamps={"action": [0.0]})
 
 
@@ -177,7 +187,7 @@ def test_in_memory_frames_batch_as_the_dataloader_does(tmp_path):
     from lerobot_tfd.datasets.embed import EmbedConfig, embed_dataset
 
     cfg = tiny(tmp_path)
-    repo_id, root = bench.demo_dataset(cfg, "drawer-open-v3", "top")
+    repo_id, root = stages.demo_dataset(cfg, "drawer-open-v3", "top")
     embed = EmbedConfig(
         repo_id=repo_id,
         root=str(root),
@@ -191,8 +201,8 @@ def test_in_memory_frames_batch_as_the_dataloader_does(tmp_path):
 
     ds = LeRobotDataset("local/emb", root=emb, delta_timestamps={"action": [0.0]})
     assert not ds.meta.camera_keys
-    fast = bench._batches(cfg, ds, bench.InMemoryFrames(ds), torch.Generator().manual_seed(7))
-    slow = bench._batches(cfg, ds, None, torch.Generator().manual_seed(7))
+    fast = bc_run._batches(cfg, ds, bc_run.InMemoryFrames(ds), torch.Generator().manual_seed(7))
+    slow = bc_run._batches(cfg, ds, None, torch.Generator().manual_seed(7))
     n_per_epoch = len(ds) // cfg.batch_size
     for _ in range(n_per_epoch + 2):  # past the end of an epoch
         a, b = next(fast), next(slow)
@@ -216,7 +226,7 @@ def test_table_statistics():
         for s, (v0, v1, v2) in enumerate([(0, 100, 40), (20, 20, 20), (0, 60, 0)])
     ]
     for r in runs:
-        r["summary"] = bench.summarize(r["evals"])
+        r["summary"] = report.summarize(r["evals"])
     table, paired, _ = build_table(cfg, runs)
     assert paired == {}  # one encoder: nothing to pair
     row = table["a"]["drawer-open-v3"]
@@ -243,7 +253,7 @@ def test_a_weightless_backbone_needs_its_encoder_weights(tmp_path):
         BenchmarkConfig(encoders=["r3m-resnet18"])
     random = BenchmarkConfig(encoders=["r3m-resnet18"], labels=["base"], encoder_weights={"base": "random"})
     (arm,) = random.arms()
-    assert arm == bench.Arm("r3m-resnet18", "base", "random") and not bench._fixed_weights(arm)
+    assert arm == config.Arm("r3m-resnet18", "base", "random") and not stages.fixed_weights(arm)
     checkpoint = tmp_path / "model.pt"
     checkpoint.write_bytes(b"")
     two = BenchmarkConfig(
@@ -252,8 +262,8 @@ def test_a_weightless_backbone_needs_its_encoder_weights(tmp_path):
         encoder_weights={"r3m-resnet18": str(checkpoint), "random": "random"},
     )
     assert [a.weights for a in two.arms()] == [str(checkpoint), "random"]  # the label's entry wins
-    assert [bench._fixed_weights(a) for a in two.arms()] == [True, False]
-    assert bench.BenchmarkConfig().arms()[0].encoder == "imagenet-efficientnet-lite0"  # weights installed
+    assert [stages.fixed_weights(a) for a in two.arms()] == [True, False]
+    assert config.BenchmarkConfig().arms()[0].encoder == "imagenet-efficientnet-lite0"  # weights installed
     with pytest.raises(ValueError, match=r"`encoder_weights` names 'r3m', which is none of the `encoders`"):
         BenchmarkConfig(encoder_weights={"r3m": "random"})
     with pytest.raises(ValueError, match=r"`encoder_weights` of 'r3m-resnet18': .*missing.pt is no file"):
@@ -291,8 +301,8 @@ def test_table_so_far_reads_only_groups_every_encoder_finished(tmp_path):
         (d / "state.json").write_text(json.dumps({"done": True, "evals": evals}))
     (out / "runs" / "b" / "drawer-open-v3" / "left" / "seed1").mkdir(parents=True)  # started, not done
 
-    saved = dataclasses.asdict(cfg)
-    results = run_benchmark(BenchmarkConfig(**{**saved, "table_only": True, "eval": EvalBudget()}))
+    saved = dataclasses.asdict(cfg) | {"eval": EvalBudget(), "launcher": cfg.launcher}
+    results = run_benchmark(BenchmarkConfig(**{**saved, "table_only": True}))
     assert results["missing"] == ["drawer-open-v3 left seed 1"]
     assert {(r["label"], r["seed"]) for r in results["runs"]} == {("a", 0), ("b", 0)}
     c = results["paired"]["b"]["all"]
@@ -303,4 +313,4 @@ def test_table_so_far_reads_only_groups_every_encoder_finished(tmp_path):
     assert not (out / "results.md").exists()  # the final table is the runner's alone
 
     with pytest.raises(ValueError, match="steps"):  # another protocol's directory is refused
-        run_benchmark(BenchmarkConfig(**{**saved, "table_only": True, "eval": EvalBudget(), "steps": 3}))
+        run_benchmark(BenchmarkConfig(**{**saved, "table_only": True, "steps": 3}))

@@ -16,8 +16,17 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from lerobot_tfd import benchmark as bench
-from lerobot_tfd.benchmark import BCRunState, BenchmarkConfig, run_benchmark
+from lerobot_tfd.benchmark import (
+    BCRunState,
+    BenchmarkConfig,
+    CellsFailedError,
+    SequentialLauncherConfig,
+    bc_run,
+    cell,
+    evaluation,
+    finished_run,
+    run_benchmark,
+)
 from lerobot_tfd.integrity import IntegrityError
 from lerobot_tfd.rundir import atomic_dir
 from lerobot_tfd.training_state import (
@@ -140,14 +149,14 @@ def test_a_run_state_that_is_no_run_state_is_refused_by_name(tmp_path):
     state = run_dir / "state.json"
     state.write_text(json.dumps({"done": True, "evals": [], "surprise": 1}))
     with pytest.raises(IntegrityError, match=r"state.json: not the state of a benchmark run .*'surprise'"):
-        bench.finished_run(run_dir)
+        finished_run(run_dir)
     state.write_text('{"step": 4, "evals": [{"st')  # cut short, and no checkpoint to rebuild it from
     with pytest.raises(
         IntegrityError, match=r"state.json: this benchmark run state is not valid JSON.*remove"
     ):
-        bench.finished_run(run_dir)
+        finished_run(run_dir)
     state.write_text(json.dumps(BCRunState(step=4, done=False).to_json()))
-    assert bench.finished_run(run_dir) is None  # a state that says "not done" is no finished run
+    assert finished_run(run_dir) is None  # a state that says "not done" is no finished run
 
     cfg = BenchmarkConfig(
         encoders=["a"], tasks=["drawer-open-v3"], views=["left"], seeds=[0], steps=2, eval_every=1
@@ -155,7 +164,7 @@ def test_a_run_state_that_is_no_run_state_is_refused_by_name(tmp_path):
     out = tmp_path / "bench"
     out.mkdir()
     (out / "benchmark_config.json").write_text(json.dumps(dataclasses.asdict(cfg)))
-    cut = bench.run_dir_of(out, "a", "drawer-open-v3", "left", 0) / "state.json"
+    cut = cell.run_dir_of(out, "a", "drawer-open-v3", "left", 0) / "state.json"
     cut.parent.mkdir(parents=True)
     cut.write_text('{"done": true, "ev')
     table_only = dataclasses.replace(cfg, output_dir=str(out), table_only=True)
@@ -180,17 +189,17 @@ def test_the_benchmarks_run_state_survives_a_kill_during_its_write(tmp_path, mon
     clean = run_benchmark(tiny(tmp_path, output_dir=str(tmp_path / "clean"), **arms))
     clean_ckpt = tmp_path / "clean" / "runs" / "base" / "drawer-open-v3" / "top" / "seed0" / "checkpoint"
 
-    real_save = bench.save_checkpoint
+    real_save = bc_run.save_checkpoint
 
     def killed_at_step_4(run, ckpt):
         if run.state.step == 4:
             raise KeyboardInterrupt("killed while writing the checkpoint of step 4")
         real_save(run, ckpt)
 
-    monkeypatch.setattr(bench, "save_checkpoint", killed_at_step_4)
+    monkeypatch.setattr(bc_run, "save_checkpoint", killed_at_step_4)
     with pytest.raises(KeyboardInterrupt):
         run_benchmark(tiny(tmp_path, **arms))
-    monkeypatch.setattr(bench, "save_checkpoint", real_save)
+    monkeypatch.setattr(bc_run, "save_checkpoint", real_save)
     run_dir = tmp_path / "bench" / "runs" / "base" / "drawer-open-v3" / "top" / "seed0"
     ckpt = run_dir / "checkpoint"
     assert json.loads((ckpt / STATE_FILE).read_text())["step"] == 2
@@ -202,13 +211,13 @@ def test_the_benchmarks_run_state_survives_a_kill_during_its_write(tmp_path, mon
     (half / "model.safetensors").write_bytes(weights[: len(weights) // 3])
     (run_dir / f".state.json.tmp-{dead}").write_text('{"step": 4, "evals": [{"step": 2, "succ')
 
-    real_update, updates = bench.update_policy, []
+    real_update, updates = bc_run.update_policy, []
 
     def counted(*args, **kwargs):
         updates.append(1)
         return real_update(*args, **kwargs)
 
-    monkeypatch.setattr(bench, "update_policy", counted)
+    monkeypatch.setattr(bc_run, "update_policy", counted)
     resumed = run_benchmark(tiny(tmp_path, resume=True, **arms))
     assert len(updates) == 2  # steps 3 and 4: resumed from the step-2 checkpoint put back, not from scratch
     assert sorted(p.name for p in run_dir.iterdir() if p.name.startswith(".")) == []  # temporaries gone
@@ -226,8 +235,8 @@ def test_the_benchmarks_run_state_survives_a_kill_during_its_write(tmp_path, mon
     def nothing_again(*args, **kwargs):
         raise AssertionError("a finished run trained or evaluated again")
 
-    monkeypatch.setattr(bench, "update_policy", nothing_again)
-    monkeypatch.setattr(bench, "eval_policy_all", nothing_again)
+    monkeypatch.setattr(bc_run, "update_policy", nothing_again)
+    monkeypatch.setattr(evaluation, "eval_policy_all", nothing_again)
     with caplog.at_level("WARNING", logger="lerobot_tfd.benchmark"):
         again = run_benchmark(tiny(tmp_path, resume=True, **arms))
     assert "state.json: this benchmark run state is not valid JSON" in caplog.text
@@ -237,5 +246,10 @@ def test_the_benchmarks_run_state_survives_a_kill_during_its_write(tmp_path, mon
 
     state_file.write_text(whole[:20])
     (ckpt / STATE_FILE).write_text('{"step": 4, "evals": [')
-    with pytest.raises(IntegrityError, match=r"checkpoint/training_state.json: this benchmark checkpoint's"):
-        run_benchmark(tiny(tmp_path, resume=True, **arms))
+    # the cell fails on every attempt: reported by name, with the file and the cell's log
+    with pytest.raises(
+        CellsFailedError, match=r"checkpoint/training_state.json: this benchmark checkpoint's"
+    ):
+        run_benchmark(tiny(tmp_path, resume=True, launcher=SequentialLauncherConfig(max_requeues=0), **arms))
+    log = (tmp_path / "bench" / "logs" / "drawer-open-v3_top_seed0.log").read_text()
+    assert "training_state.json: this benchmark checkpoint's training state is not valid JSON" in log

@@ -11,7 +11,7 @@ import pytest
 from lerobot_tfd.data.fho_dataset import FHODataset
 from lerobot_tfd.data.sim_fho import SynthConfig, synthesize
 from lerobot_tfd.envs import metaworld_sim as mw
-from lerobot_tfd.rundir import unfinished
+from lerobot_tfd.rundir import host_name, unfinished
 
 
 def tiny(out: Path, **kw) -> SynthConfig:
@@ -192,7 +192,7 @@ def test_killed_overwrite_keeps_the_old_output(sim_root, tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert tmp is not None and tmp.name == f".fho.tmp-{proc.pid}" and tmp.exists()
+    assert tmp is not None and tmp.name == f".fho.tmp-{host_name()}-{proc.pid}" and tmp.exists()
     assert _tree_digest(out) == before  # the old output, byte for byte
 
     synthesize(tiny(out, overwrite=True, train_rollouts=2))  # the next run cleans up after the dead one

@@ -1,0 +1,230 @@
+"""One BC run of the benchmark -- (encoder, task, view, training seed): `tfd_bc` trained with LeRobot's own
+pieces (`make_policy`, the policy's processors, `update_policy` on Accelerate), checkpointed before every
+evaluation, resumed exactly from its checkpoint."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from accelerate import Accelerator
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.envs.factory import make_env_pre_post_processors
+from lerobot.policies.factory import make_policy
+from lerobot.scripts.lerobot_train import update_policy
+from lerobot.utils.logging_utils import AverageMeter, MetricsTracker
+
+from lerobot_tfd.benchmark.config import Arm, BenchmarkConfig
+from lerobot_tfd.benchmark.evaluation import finish_evaluation
+from lerobot_tfd.benchmark.stages import demo_dataset, embedded_dataset, fixed_weights
+from lerobot_tfd.benchmark.state import CHECKPOINT, RUN_STATE_FILE, BCRunState, finished_run
+from lerobot_tfd.encoders import available_backbones
+from lerobot_tfd.integrity import read_json
+from lerobot_tfd.policies.tfd_bc import TFDBCConfig, TFDBCPolicy, make_tfd_bc_pre_post_processors
+from lerobot_tfd.rundir import atomic_dir, clean_stale_in
+from lerobot_tfd.training_state import STATE_FILE, load_training_state, save_training_state
+
+logger = logging.getLogger("lerobot_tfd.benchmark")
+
+
+def train_tracker(batch_size: int, dataset: Any) -> MetricsTracker:
+    """The `MetricsTracker` that LeRobot's `update_policy` fills (loss, grad norm, lr, update time)."""
+    meters = {
+        "loss": AverageMeter("loss"),
+        "grad_norm": AverageMeter("grdn"),
+        "lr": AverageMeter("lr"),
+        "update_s": AverageMeter("updt_s"),
+    }
+    return MetricsTracker(batch_size, dataset.num_frames, dataset.num_episodes, meters)
+
+
+@dataclass
+class Trainee:
+    """What one run trains: the policy, its optimizer, LeRobot's processors and its progress (`state`)."""
+
+    policy: Any
+    optimizer: Any
+    pre: Any
+    post: Any
+    env_pre: Any
+    env_post: Any
+    state: BCRunState
+
+
+class InMemoryFrames:
+    """Every frame of an image-free dataset (an embedded copy) held as tensors, read once through the
+    dataset's own `__getitem__`: a batch is an index into them -- the same items, collated as the DataLoader
+    collates them, without LeRobotDataset's per-row cost (~0.5 ms a frame here, which would bound BC over
+    embeddings)."""
+
+    def __init__(self, dataset: Any) -> None:
+        items = [dataset[i] for i in range(len(dataset))]
+        self.tensors = {
+            k: torch.stack([it[k] for it in items]) for k, v in items[0].items() if torch.is_tensor(v)
+        }
+        self.lists = {k: [it[k] for it in items] for k, v in items[0].items() if not torch.is_tensor(v)}
+        self.n = len(items)
+
+    def batch(self, indices: list[int]) -> dict:
+        idx = torch.as_tensor(indices)
+        return {k: v[idx] for k, v in self.tensors.items()} | {
+            k: [v[i] for i in indices] for k, v in self.lists.items()
+        }
+
+
+def run_one(
+    cfg: BenchmarkConfig, arm: Arm, task: str, view: str, seed: int, envs: Any, env_cfg: Any, run_dir: Path
+) -> BCRunState:
+    """Train and evaluate one (encoder, task, view, seed); resumes from `run_dir` if it holds a checkpoint.
+    torch's thread count (pinned by the cell) is recorded in the state."""
+    clean_stale_in(run_dir)  # what killed writers left: a temporary state file, a checkpoint half swapped in
+    finished = finished_run(run_dir)
+    if finished is not None:
+        return finished
+    repo_id, root = demo_dataset(cfg, task, view)
+    if cfg.embed and fixed_weights(arm):
+        repo_id, root = embedded_dataset(cfg, arm, repo_id, root)
+    device = cfg.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    dataset = LeRobotDataset(repo_id, root=root, delta_timestamps={"action": [0.0]})
+    run = build_or_resume(cfg, arm, dataset, env_cfg, device, run_dir / CHECKPOINT)
+    if run.state.step:
+        logger.info("resuming %s %s %s seed %d at step %d", arm.label, task, view, seed, run.state.step)
+    frames = None if dataset.meta.camera_keys else InMemoryFrames(dataset)
+    name = f"{arm.label} | {task} {view} seed {seed}"
+    train_and_evaluate(cfg, run, dataset, frames, envs, seed, run_dir, name)
+    policy_config = read_json(run_dir / CHECKPOINT / "config.json", "policy config")
+    state = dataclasses.replace(
+        run.state, done=True, policy_config=policy_config, threads=torch.get_num_threads()
+    )
+    state.write(run_dir / RUN_STATE_FILE)
+    for stale in run_dir.glob("eval_step*.json"):  # episodes of an evaluation already in `evals`
+        stale.unlink()
+    return state
+
+
+def build_or_resume(
+    cfg: BenchmarkConfig, arm: Arm, dataset: Any, env_cfg: Any, device: str, ckpt: Path
+) -> Trainee:
+    """A fresh `tfd_bc` policy and optimizer, or those of the checkpoint `ckpt` (weights, optimizer, every RNG
+    and the run's state) when there is one."""
+    if ckpt.exists():
+        policy = TFDBCPolicy.from_pretrained(str(ckpt), config=None)
+        policy.to(device)
+    else:
+        size = cfg.image_size if arm.encoder in available_backbones() else None
+        policy_cfg = TFDBCConfig(
+            encoder=arm.encoder,
+            encoder_weights=arm.weights,
+            encoder_image_size=size,
+            device=device,
+            push_to_hub=False,
+            optimizer_lr=cfg.lr,
+        )
+        policy = make_policy(policy_cfg, ds_meta=dataset.meta)
+    pre, post = make_tfd_bc_pre_post_processors(policy.config, dataset.meta.stats)
+    env_pre, env_post = make_env_pre_post_processors(env_cfg, policy.config)
+    optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
+    state = BCRunState()
+    if ckpt.exists():
+        saved = load_training_state(ckpt, optimizer, what="benchmark checkpoint")
+        state = BCRunState.from_json(saved, ckpt / STATE_FILE)
+    return Trainee(policy, optimizer, pre, post, env_pre, env_post, state)
+
+
+def train_and_evaluate(
+    cfg: BenchmarkConfig,
+    run: Trainee,
+    dataset: Any,
+    frames: InMemoryFrames | None,
+    envs: Any,
+    seed: int,
+    run_dir: Path,
+    name: str,
+) -> None:
+    """LeRobot's `update_policy` from `run.state.step` to `cfg.steps`; every `eval_every` steps (and at the
+    last) a checkpoint in `run_dir`, then an evaluation, appended to `run.state.evals`.
+
+    Resumes exactly: the batches of each stretch between two evaluations come from a generator seeded by
+    (seed, step at its start), in an interrupted run as in one that was not; the evaluation runs on a fork
+    of the RNGs; and an evaluation the interruption cut short is completed from its saved episodes."""
+    if run.state.pending_eval:
+        finish_evaluation(cfg, run, envs, run_dir, name)
+    accelerator = Accelerator(cpu=str(run.policy.config.device) == "cpu")
+    step = run.state.step
+    while step < cfg.steps:
+        t0 = time.perf_counter()
+        tracker = train_tracker(cfg.batch_size, dataset)
+        batches = _batches(cfg, dataset, frames, torch.Generator().manual_seed(seed * 1_000_003 + step))
+        stop = min(cfg.steps, (step // cfg.eval_every + 1) * cfg.eval_every)
+        while step < stop:
+            batch = run.pre(next(batches))
+            tracker, _ = update_policy(
+                tracker, run.policy, batch, run.optimizer, 10.0, accelerator=accelerator
+            )
+            step += 1
+        run.state.step = step
+        run.state.train_s += time.perf_counter() - t0
+        run.state.pending_eval = {"step": step, "train_loss": float(tracker.loss.avg)}
+        save_checkpoint(run, run_dir / CHECKPOINT)
+        finish_evaluation(cfg, run, envs, run_dir, name)
+
+
+def _batches(
+    cfg: BenchmarkConfig, dataset: Any, frames: InMemoryFrames | None, generator: torch.Generator
+) -> Iterator[dict]:
+    """Shuffled training batches without end (the order starts over when an epoch is used up): from the
+    DataLoader, or -- for an image-free dataset -- from its frames in memory, in the order the DataLoader's
+    sampler draws with the same generator."""
+    if frames is not None:
+        sampler = torch.utils.data.BatchSampler(
+            torch.utils.data.RandomSampler(range(frames.n), generator=generator),
+            cfg.batch_size,
+            drop_last=True,
+        )
+
+        def epoch() -> Iterator[dict]:
+            # a DataLoader iterator draws its workers' base seed from the generator before the sampler's
+            # permutation; drawn here too, so both paths see the same order epoch after epoch
+            torch.empty((), dtype=torch.int64).random_(generator=generator)
+            return (frames.batch(indices) for indices in sampler)
+
+        source: Any = epoch()
+        restart = epoch
+    else:
+        loader = torch.utils.data.DataLoader(
+            dataset,
+            batch_size=cfg.batch_size,
+            shuffle=True,
+            drop_last=True,
+            num_workers=cfg.num_workers,
+            generator=generator,
+            persistent_workers=cfg.num_workers > 0,
+        )
+        source, restart = iter(loader), lambda: iter(loader)
+    while True:
+        empty = True
+        for batch in source:
+            empty = False
+            yield batch
+        if empty:
+            raise ValueError(
+                f"no training batch: {len(dataset)} frames make no full batch of {cfg.batch_size}; "
+                "lower --batch_size or record more demos"
+            )
+        source = restart()
+
+
+def save_checkpoint(run: Trainee, ckpt: Path) -> None:
+    """Weights, optimizer, every RNG and the run's state in `ckpt`, replaced as a whole (`atomic_dir`)."""
+    with atomic_dir(ckpt, what="benchmark checkpoint") as tmp:
+        run.policy.save_pretrained(tmp)
+        save_training_state(tmp, run.optimizer, run.state.to_json())

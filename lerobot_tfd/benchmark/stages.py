@@ -1,0 +1,125 @@
+"""The shared stages of a benchmark: the demonstrations of each (task, view) and each encoder's embeddings of
+them. Each is kept in `data_dir` (shared between runs and benchmarks), made once under an exclusive lease
+(`lease.exclusive`): of any number of drivers and cells that need it at once, one makes it and the others
+wait, then read it."""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+from pathlib import Path
+
+from lerobot_tfd.benchmark.config import Arm, BenchmarkConfig
+from lerobot_tfd.benchmark.lease import exclusive
+from lerobot_tfd.datasets.embed import EmbedConfig, embed_dataset
+from lerobot_tfd.datasets.metaworld_record import RecordConfig, record_metaworld
+from lerobot_tfd.datasets.minari_record import record_minari
+from lerobot_tfd.datasets.writing import check_complete
+from lerobot_tfd.encoders import available_backbones, load_encoder
+from lerobot_tfd.encoders.tfd_encoder import RANDOM_WEIGHTS
+from lerobot_tfd.envs import metaworld_sim as mw
+from lerobot_tfd.envs import suites
+
+
+def _lease_of(out: Path) -> Path:
+    return out.with_name(f".{out.name}.lease")
+
+
+def demo_dataset(cfg: BenchmarkConfig, task: str, view: str) -> tuple[str, Path]:
+    """(repo_id, root) of the demonstrations of (task, view), recorded or converted on first use."""
+    name = f"{cfg.suite}_{task}_{view}_{cfg.image_size}px_{cfg.demos}demos_{cfg.render}"
+    hold = 0
+    if cfg.suite == "metaworld":
+        # R3M's demonstrations are whole 500-step episodes: the expert goes on (holding the goal) after
+        # success, which the final-step success of the evaluation needs; a shortened evaluation holds that
+        # long
+        hold = cfg.episode_length or mw.MAX_EPISODE_STEPS
+        name += f"_hold{hold}"
+    root = Path(cfg.data_dir).expanduser() / name
+    repo_id = f"local/{name}"
+    if root.exists():
+        check_complete(root)
+        return repo_id, root
+    root.parent.mkdir(parents=True, exist_ok=True)
+    with exclusive(_lease_of(root), f"recording {name}"):
+        if root.exists():  # made by the holder this one waited for
+            check_complete(root)
+            return repo_id, root
+        _record(cfg, task, view, repo_id, root, hold)
+    return repo_id, root
+
+
+def _record(cfg: BenchmarkConfig, task: str, view: str, repo_id: str, root: Path, hold: int) -> None:
+    if cfg.suite == "metaworld":
+        record_metaworld(
+            RecordConfig(
+                repo_id=repo_id,
+                root=str(root),
+                task=task,
+                n_episodes=cfg.demos,
+                cameras=[suites.metaworld_camera(view)],
+                image_size=cfg.image_size,
+                render=cfg.render,
+                steps_after_success=hold,
+            )
+        )
+    else:
+        record_minari(
+            RecordConfig(
+                repo_id=repo_id,
+                root=str(root),
+                suite=cfg.suite,
+                task=task,
+                n_episodes=cfg.demos,
+                cameras=[view],
+                image_size=cfg.image_size,
+                render=cfg.render,
+                minari_dataset=cfg.minari_datasets[task],
+            )
+        )
+
+
+def embedded_dataset(cfg: BenchmarkConfig, arm: Arm, repo_id: str, root: Path) -> tuple[str, Path]:
+    """(repo_id, root) of the demonstrations with `arm`'s embeddings (`lerobot-tfd-embed`), written once per
+    (encoder identity, dataset) into `data_dir` and shared by every seed and benchmark."""
+    size = cfg.image_size if arm.encoder in available_backbones() else None
+    name = f"{root.name}_emb_{_identity_digest(arm.encoder, arm.weights, size)}"
+    out = Path(cfg.data_dir).expanduser() / name
+    if out.exists():
+        return f"local/{name}", check_complete(out)
+    with exclusive(_lease_of(out), f"embedding {name}"):
+        if not out.exists():
+            _embed(cfg, arm, repo_id, root, size, out, name)
+    return f"local/{name}", check_complete(out)
+
+
+def _embed(
+    cfg: BenchmarkConfig, arm: Arm, repo_id: str, root: Path, size: int | None, out: Path, name: str
+) -> None:
+    embed = EmbedConfig(
+        repo_id=repo_id,
+        root=str(root),
+        encoder=arm.encoder,
+        encoder_weights=arm.weights,
+        encoder_image_size=size,
+        out_root=str(out),
+        out_repo_id=f"local/{name}",
+        num_workers=cfg.num_workers,
+        device=cfg.device,
+    )
+    embed_dataset(embed)
+
+
+def fixed_weights(arm: Arm) -> bool:
+    """Whether `arm` has fixed weights (a saved encoder, a Hub id, a pretrained backbone, an imported
+    checkpoint): a `random` backbone is another network for every seed, so it trains from the images instead
+    of shared embeddings."""
+    return not (arm.encoder in available_backbones() and arm.weights == RANDOM_WEIGHTS)
+
+
+@functools.cache
+def _identity_digest(encoder: str, weights: str | None, size: int | None) -> str:
+    """12 hex digits naming an encoder's identity (backbone, size, preprocessing, weights)."""
+    identity = load_encoder(encoder, weights=weights, image_size=size).identity()
+    return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:12]
