@@ -3,9 +3,11 @@
 log() { printf '\033[1m[%s]\033[0m %s\n' "${LOG_TAG:-setup}" "$*"; }
 
 # libosmesa6: MuJoCo's headless software renderer (MUJOCO_GL=osmesa); libgl1/libglu1: OpenGL loaders;
-# ffmpeg: shared libraries torchcodec needs to decode video. Installed with apt-get when missing.
+# ffmpeg: shared libraries torchcodec needs to decode video; slurm-wlm, munge: the one-node SLURM cluster of
+# the `slurm` tests (scripts/slurm_cluster.sh; Debian 12: Slurm 22.05, ~10 s to install). Installed with
+# apt-get when missing.
 install_system_packages() {
-    local packages=(libosmesa6 libgl1 libglu1-mesa ffmpeg) missing=() p sudo=""
+    local packages=(libosmesa6 libgl1 libglu1-mesa ffmpeg slurm-wlm munge) missing=() p sudo=""
     for p in "${packages[@]}"; do
         dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
     done

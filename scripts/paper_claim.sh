@@ -17,6 +17,13 @@
 # BC_STEPS, EVAL_EVERY, EVAL_EPISODES, FINAL_EPISODES, EVAL_BATCH, EVAL_ASYNC, DEVICE; STOP_AFTER=encoders stops after 2;
 # TABLE_ONLY=true writes bench/results_so_far.md from the (task, seed) groups every encoder has finished (while
 # the run goes on, or after a stop) and trains nothing.
+# Where the cells -- (task, seed) x the three encoders -- run: LAUNCHER=sequential (default, this process),
+# LAUNCHER=local (WORKERS processes here), LAUNCHER=slurm (submitit job arrays: PARTITION, CPUS_PER_TASK, MEM_GB,
+# GPUS_PER_TASK, TIMEOUT_MIN, MAX_PARALLEL, CELLS_PER_JOB, SLURM_SETUP (a JSON list of shell lines), WAIT=false to
+# submit and return; rerun the same command to wait and aggregate). THREADS_PER_RUN pins torch's threads in every
+# cell (default: the launcher's share). The power-sized run the README describes:
+#   LAUNCHER=slurm MAX_PARALLEL=64 CPUS_PER_TASK=2 SEEDS="$(python3 -c 'print(list(range(160)))')" \
+#     EVAL_EPISODES=10 FINAL_EPISODES=10 scripts/paper_claim.sh
 set -euo pipefail
 HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 BIN="${BIN:-$HERE/.venv/bin}"
@@ -61,7 +68,22 @@ done
 
 [[ "${STOP_AFTER:-}" == encoders ]] && exit 0
 
-# 3. the comparison
+# 3. the comparison, on the chosen launcher
+LAUNCHER="${LAUNCHER:-sequential}"
+LAUNCH=(--launcher.type="$LAUNCHER")
+case "$LAUNCHER" in
+  sequential) ;;
+  local) LAUNCH+=(--launcher.workers="${WORKERS:-2}") ;;
+  slurm)
+    LAUNCH+=(--launcher.cpus_per_task="${CPUS_PER_TASK:-2}" --launcher.mem_gb="${MEM_GB:-8}"
+      --launcher.gpus_per_task="${GPUS_PER_TASK:-0}" --launcher.timeout_min="${TIMEOUT_MIN:-120}"
+      --launcher.max_parallel="${MAX_PARALLEL:-16}" --launcher.cells_per_job="${CELLS_PER_JOB:-1}"
+      --launcher.setup="${SLURM_SETUP:-[]}" --launcher.wait="${WAIT:-true}"
+      --launcher.logs_dir="$OUT/bench/slurm")
+    [[ -n "${PARTITION:-}" ]] && LAUNCH+=(--launcher.partition="$PARTITION") ;;
+  *) echo "paper_claim.sh: LAUNCHER must be sequential, local or slurm, got '$LAUNCHER'" >&2; exit 2 ;;
+esac
+[[ -n "${THREADS_PER_RUN:-}" ]] && LAUNCH+=(--threads_per_run="$THREADS_PER_RUN")
 RESUME=false; [[ -f "$OUT/bench/benchmark_config.json" ]] && RESUME=true
 "$BIN/lerobot-tfd-benchmark" --table_only="$TABLE_ONLY" \
   --encoders="[\"$BASE\", \"$OUT/tfd_all/encoder\", \"$OUT/tfd_time/encoder\"]" \
@@ -70,4 +92,4 @@ RESUME=false; [[ -f "$OUT/bench/benchmark_config.json" ]] && RESUME=true
   --steps="$BC_STEPS" --eval_every="$EVAL_EVERY" --eval.n_episodes="$EVAL_EPISODES" \
   --eval.final_n_episodes="$FINAL_EPISODES" --eval.batch_size="$EVAL_BATCH" --eval.async_envs="$EVAL_ASYNC" \
   --device="$DEVICE" \
-  --data_dir="$OUT/demos" --output_dir="$OUT/bench" --resume="$RESUME"
+  --data_dir="$OUT/demos" --output_dir="$OUT/bench" --resume="$RESUME" "${LAUNCH[@]}"

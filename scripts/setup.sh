@@ -13,7 +13,7 @@ VENV="$ROOT/.venv"
 
 source scripts/lib.sh
 
-# --- 1. system packages (scripts/lib.sh: libosmesa6, libgl1, libglu1-mesa, ffmpeg) --------------------------
+# --- 1. system packages (scripts/lib.sh: libosmesa6, libgl1, libglu1-mesa, ffmpeg, slurm-wlm, munge) --------
 install_system_packages
 
 # --- 2. a Python 3.12 and the package -----------------------------------------------------------------

@@ -24,6 +24,8 @@ import torch  # noqa: E402
 if WORKERS > 1:
     torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
 
+pytest_plugins = ["tests.slurm_fixtures"]  # `slurm_cluster`: the one-node SLURM cluster of the `slurm` tests
+
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """With several workers, the files that hold `slow` end-to-end tests first, each file's tests together and

@@ -129,7 +129,25 @@ def test_every_readme_command_is_known_and_its_flags_parse():
     scripts = {ep.name for ep in importlib.metadata.entry_points(group="console_scripts")}
     checked, programs = 0, set()
     for tokens in readme_commands():
+        env = {}
+        while tokens and re.fullmatch(r"[A-Z_][A-Z0-9_]*=.*", tokens[0]):  # `VAR=value command ...`
+            key, _, value = tokens.pop(0).partition("=")
+            env[key] = value
         program = Path(tokens[0]).name
+        if env and program != "paper_claim.sh":
+            assert program.startswith("lerobot") or program.endswith(".sh"), tokens
+        if program == "paper_claim.sh":  # its knobs are environment variables, each named in its header
+            text = (REPO_ROOT / "scripts" / "paper_claim.sh").read_text()
+            assert all(re.search(rf"\b{k}\b", text) for k in env), (env, tokens)
+            programs.add(program)
+            continue
+        if program == "sbatch":  # sbatch's own options, the script, then the script's arguments
+            script = next(i for i, t in enumerate(tokens[1:], 1) if not t.startswith("-"))
+            assert (REPO_ROOT / tokens[script]).is_file(), tokens
+            assert tokens[script] == "scripts/train.sbatch", tokens  # lerobot-tfd-train as a job
+            checked += check_flags("lerobot-tfd-train", tokens[script + 1 :])
+            programs.add(program)
+            continue
         if program == "accelerate":
             assert tokens[1] == "launch" and "-m" in tokens, tokens
             m = tokens.index("-m")

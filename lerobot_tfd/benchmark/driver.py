@@ -22,7 +22,7 @@ from lerobot_tfd.benchmark.cell import CELLS_DIR, cell_finished, log_path, run_d
 from lerobot_tfd.benchmark.config import CONFIG_FILE, RESUME_KEYS, Arm, BenchmarkConfig, parse_shard
 from lerobot_tfd.benchmark.lease import Lease, LeaseHeld
 from lerobot_tfd.benchmark.local_pool import run_local, run_sequential
-from lerobot_tfd.benchmark.plan import Plan, make_plan
+from lerobot_tfd.benchmark.plan import Plan, make_plan, stage_made
 from lerobot_tfd.benchmark.report import build_table, plot_curves, summarize
 from lerobot_tfd.benchmark.state import RUN_STATE_FILE, BCRunState
 from lerobot_tfd.cli import run_cli
@@ -63,7 +63,11 @@ def run_benchmark(cfg: BenchmarkConfig) -> dict:
         atomic_write_json(out / CONFIG_FILE, current)
         t0 = time.perf_counter()
         plan = make_plan(cfg).shard(index, count)
-        todo = dataclasses.replace(plan, cells=tuple(c for c in plan.cells if not cell_finished(cfg, c)))
+        todo = Plan(
+            tuple(s for s in plan.demos if not stage_made(cfg, s)),
+            tuple(s for s in plan.embeds if not stage_made(cfg, s)),
+            tuple(c for c in plan.cells if not cell_finished(cfg, c)),
+        )
         logger.info(
             "%d of the %d cells to run (%s launcher, %d threads per run)",
             len(todo.cells),
@@ -150,41 +154,43 @@ def _state_file(out: Path, arm: Arm, task: str, view: str, seed: int) -> Path:
 def table_so_far(cfg: BenchmarkConfig, out: Path) -> dict:
     """`results_so_far.md` / `.json` from the finished runs in `out` (which must hold this benchmark: same
     protocol). Only (task, view, seed) groups every encoder has finished enter, so every difference is
-    paired. A run state that is not what it should be is refused, naming the file (nothing is repaired here:
-    a resumed benchmark does that)."""
+    paired. A group with a run state that cannot be read is left out and named with the reason (in the
+    table, in `unreadable`, and in a warning); nothing is repaired here -- a resumed benchmark does that."""
     config_file = out / CONFIG_FILE
     if not config_file.is_file():
         raise FileNotFoundError(f"{out}: no benchmark here (no {CONFIG_FILE})")
     saved = read_json(config_file, "benchmark config")
     check_same_settings(saved, dataclasses.asdict(cfg), RESUME_KEYS, what=str(out))
-    runs, missing = [], []
+    runs, missing, unreadable = [], [], {}
     for task in cfg.tasks:
         for view in cfg.views:
             for seed in cfg.seeds:
-                group = []
+                group, name = [], f"{task} {view} seed {seed}"
                 for arm in cfg.arms():
                     f = run_dir_of(out, arm.label, task, view, seed) / RUN_STATE_FILE
-                    state = BCRunState.read(f) if f.is_file() else BCRunState()
+                    try:
+                        state = BCRunState.read(f) if f.is_file() else BCRunState()
+                    except ValueError as e:
+                        logger.warning("left out of the table: %s", e)
+                        unreadable[name] = str(e)
+                        break
                     if not state.done:
                         break
                     group.append(run_record(cfg, arm, task, view, seed, state))
                 if len(group) == len(cfg.encoders):
                     runs += group
                 else:
-                    missing.append(f"{task} {view} seed {seed}")
+                    missing.append(name)
     if not runs:
         raise ValueError(f"{out}: no (task, view, seed) has finished for every encoder yet")
     table, paired, markdown = build_table(cfg, runs)
     if missing:
         markdown += f"\n_Not finished yet (left out): {', '.join(missing)}._\n"
+    for name, why in unreadable.items():
+        markdown += f"\n_{name}: a run state cannot be read: {why}_\n"
     atomic_write_text(out / "results_so_far.md", markdown)
-    results = {
-        "config": config_record(cfg),
-        "table": table,
-        "paired": paired,
-        "runs": runs,
-        "missing": missing,
-    }
+    results = {"config": config_record(cfg), "table": table, "paired": paired, "runs": runs}
+    results |= {"missing": missing, "unreadable": unreadable}
     atomic_write_json(out / "results_so_far.json", results)
     return results
 

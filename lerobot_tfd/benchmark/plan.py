@@ -13,7 +13,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from lerobot_tfd.benchmark.config import BenchmarkConfig
-from lerobot_tfd.benchmark.stages import demo_dataset, embedded_dataset, fixed_weights
+from lerobot_tfd.benchmark.stages import (
+    demo_dataset,
+    demo_root,
+    embedded_dataset,
+    embedded_root,
+    fixed_weights,
+)
 
 
 @dataclass(frozen=True)
@@ -95,3 +101,12 @@ def run_stage(cfg: BenchmarkConfig, stage: Stage) -> str:
         (arm,) = [a for a in cfg.arms() if a.label == stage.label]
         repo_id, root = embedded_dataset(cfg, arm, repo_id, root)
     return str(root)
+
+
+def stage_made(cfg: BenchmarkConfig, stage: Stage) -> bool:
+    """Whether the stage's dataset is there already (made by an earlier run; `run_stage` checks it whole)."""
+    _, root, _ = demo_root(cfg, stage.task, stage.view)
+    if stage.label is not None:
+        (arm,) = [a for a in cfg.arms() if a.label == stage.label]
+        _, root = embedded_root(cfg, arm, root)
+    return root.exists()

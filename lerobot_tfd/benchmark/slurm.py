@@ -15,6 +15,8 @@ result files (no accounting database is needed).
 from __future__ import annotations
 
 import logging
+import os
+import signal
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -44,11 +46,16 @@ LAUNCH_FILE = "launch.json"
 
 
 class UnitsJob(Checkpointable):
-    """One array task: its units, one after another. Requeued as it is (submitit's `Checkpointable`): every
-    unit resumes from what it saved, so nothing needs to travel with the requeue."""
+    """One array task: its units, one after another. Requeued as it is (submitit's `Checkpointable`, at its
+    time limit): every unit resumes from what it saved, so nothing needs to travel with the requeue.
+
+    SIGTERM -- what SLURM sends a job it requeues, preempts or cancels, before killing it -- stops the task at
+    once (submitit would let it run on until the kill): everything a cell writes is written atomically, so
+    stopping anywhere is as safe as the kill that follows, and the rerun continues from what was saved."""
 
     def __call__(self, cfg: BenchmarkConfig, units: Sequence[Cell | Stage]) -> list[str]:
         logging.basicConfig(level=logging.INFO, format=LOG_FORMAT, force=True)
+        signal.signal(signal.SIGTERM, _stop_now)
         for unit in units:
             if isinstance(unit, Cell):
                 run_cell(cfg, unit)
@@ -57,26 +64,34 @@ class UnitsJob(Checkpointable):
         return [u.id for u in units]
 
 
+def _stop_now(signum: int, frame: Any) -> None:
+    logger.warning("SIGTERM (the job is requeued, preempted or cancelled): stopping; a rerun continues")
+    for handler in logging.getLogger().handlers:
+        handler.flush()
+    os._exit(128 + signum)
+
+
 def executor_for(cfg: BenchmarkConfig, folder: Path) -> Any:
+    """submitit's SLURM executor with the launcher's resources; a job that times out or is preempted is
+    requeued at most `max_requeues` times (`max_num_timeout`)."""
     launcher = cfg.launcher
     assert isinstance(launcher, SlurmLauncherConfig)
-    executor = submitit.AutoExecutor(folder=folder / "%j", cluster="slurm")
+    executor = submitit.SlurmExecutor(folder=folder / "%j", max_num_timeout=launcher.max_requeues)
     threads = launcher.threads(cfg.threads_per_run)
     params: dict[str, Any] = {
-        "name": launcher.job_name,
-        "timeout_min": launcher.timeout_min,
+        "job_name": launcher.job_name,
+        "time": launcher.timeout_min,
         "cpus_per_task": launcher.cpus_per_task,
-        "mem_gb": launcher.mem_gb,
-        "tasks_per_node": 1,
+        "mem": f"{max(1, round(launcher.mem_gb * 1024))}M",
+        "ntasks_per_node": 1,
         "nodes": 1,
-        "slurm_array_parallelism": launcher.max_parallel,
-        "slurm_setup": [*launcher.setup, f"export OMP_NUM_THREADS={threads}"],
-        "slurm_max_num_timeout": launcher.max_requeues,
+        "array_parallelism": launcher.max_parallel,
+        "setup": [*launcher.setup, f"export OMP_NUM_THREADS={threads}"],
     }
     if launcher.partition:
-        params["slurm_partition"] = launcher.partition
+        params["partition"] = launcher.partition
     if launcher.gpus_per_task:
-        params["slurm_gpus_per_task"] = launcher.gpus_per_task
+        params["gpus_per_task"] = launcher.gpus_per_task
     executor.update_parameters(**params)
     return executor
 
@@ -114,9 +129,7 @@ class SlurmRun:
         executor = executor_for(self.cfg, self.folder)
         if after:
             executor.update_parameters(
-                slurm_additional_parameters={
-                    "dependency": "afterok:" + ":".join(sorted({a.split("_")[0] for a in after}))
-                }
+                dependency="afterok:" + ":".join(sorted({a.split("_")[0] for a in after}))
             )
         jobs = executor.map_array(UnitsJob(), [self.cfg] * len(chunks), chunks)
         submitted = [

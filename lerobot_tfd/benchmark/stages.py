@@ -26,8 +26,8 @@ def _lease_of(out: Path) -> Path:
     return out.with_name(f".{out.name}.lease")
 
 
-def demo_dataset(cfg: BenchmarkConfig, task: str, view: str) -> tuple[str, Path]:
-    """(repo_id, root) of the demonstrations of (task, view), recorded or converted on first use."""
+def demo_root(cfg: BenchmarkConfig, task: str, view: str) -> tuple[str, Path, int]:
+    """(repo_id, root, steps the expert holds the goal) of the demonstrations of (task, view)."""
     name = f"{cfg.suite}_{task}_{view}_{cfg.image_size}px_{cfg.demos}demos_{cfg.render}"
     hold = 0
     if cfg.suite == "metaworld":
@@ -36,8 +36,13 @@ def demo_dataset(cfg: BenchmarkConfig, task: str, view: str) -> tuple[str, Path]
         # long
         hold = cfg.episode_length or mw.MAX_EPISODE_STEPS
         name += f"_hold{hold}"
-    root = Path(cfg.data_dir).expanduser() / name
-    repo_id = f"local/{name}"
+    return f"local/{name}", Path(cfg.data_dir).expanduser() / name, hold
+
+
+def demo_dataset(cfg: BenchmarkConfig, task: str, view: str) -> tuple[str, Path]:
+    """(repo_id, root) of the demonstrations of (task, view), recorded or converted on first use."""
+    repo_id, root, hold = demo_root(cfg, task, view)
+    name = root.name
     if root.exists():
         check_complete(root)
         return repo_id, root
@@ -83,15 +88,21 @@ def _record(cfg: BenchmarkConfig, task: str, view: str, repo_id: str, root: Path
 def embedded_dataset(cfg: BenchmarkConfig, arm: Arm, repo_id: str, root: Path) -> tuple[str, Path]:
     """(repo_id, root) of the demonstrations with `arm`'s embeddings (`lerobot-tfd-embed`), written once per
     (encoder identity, dataset) into `data_dir` and shared by every seed and benchmark."""
-    size = cfg.image_size if arm.encoder in available_backbones() else None
-    name = f"{root.name}_emb_{_identity_digest(arm.encoder, arm.weights, size)}"
-    out = Path(cfg.data_dir).expanduser() / name
+    size, out = embedded_root(cfg, arm, root)
+    name = out.name
     if out.exists():
         return f"local/{name}", check_complete(out)
     with exclusive(_lease_of(out), f"embedding {name}"):
         if not out.exists():
             _embed(cfg, arm, repo_id, root, size, out, name)
     return f"local/{name}", check_complete(out)
+
+
+def embedded_root(cfg: BenchmarkConfig, arm: Arm, root: Path) -> tuple[int | None, Path]:
+    """(image size, root) of `arm`'s embeddings of the demonstrations in `root`."""
+    size = cfg.image_size if arm.encoder in available_backbones() else None
+    name = f"{root.name}_emb_{_identity_digest(arm.encoder, arm.weights, size)}"
+    return size, Path(cfg.data_dir).expanduser() / name
 
 
 def _embed(
