@@ -4,6 +4,8 @@ the host so one node of a cluster never removes what another writes."""
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import os
 import subprocess
 import sys
@@ -168,3 +170,21 @@ def test_only_this_hosts_dead_temporaries_are_cleaned(tmp_path):
     removed = clean_stale_in(folder)
     assert sorted(removed) == sorted([mine_dead, legacy])
     assert mine_live.exists() and other_host.exists()
+
+
+def test_a_cell_refuses_an_output_dir_that_moved_or_holds_another_plan(tmp_path):
+    from lerobot_tfd.benchmark import Cell, run_cell
+    from lerobot_tfd.benchmark.driver import config_record
+
+    cfg = BenchmarkConfig(
+        output_dir=str(tmp_path / "bench"), tasks=["drawer-open-v3"], views=["top"], seeds=[0]
+    )
+    cell = Cell("drawer-open-v3", "top", 0)
+    with pytest.raises(FileNotFoundError, match=r"no benchmark here .*was the output directory moved"):
+        run_cell(cfg, cell)
+    (tmp_path / "bench").mkdir()
+    other = dataclasses.replace(cfg, steps=cfg.steps + 1)
+    (tmp_path / "bench" / "benchmark_config.json").write_text(json.dumps(config_record(other)))
+    with pytest.raises(ValueError, match=rf"steps: saved {cfg.steps + 1}, now {cfg.steps}"):
+        run_cell(cfg, cell)
+    assert sorted(p.name for p in (tmp_path / "bench").iterdir()) == ["benchmark_config.json"]  # nothing run
