@@ -219,7 +219,7 @@ def test_two_drivers_on_one_output_dir_the_second_refuses_naming_the_first(root,
         [
             sys.executable,
             "-c",
-            "import sys, time; from lerobot_tfd.benchmark.lease import Lease, job_state; "
+            "import sys, time; from lerobot_tfd.benchmark.lease import Lease; "
             f"Lease.acquire({str(reference / 'driver.lease')!r}, 'a driver'); print('held', flush=True); "
             "time.sleep(120)",
         ],

@@ -27,7 +27,7 @@ from lerobot_tfd.benchmark.report import build_table, plot_curves, summarize
 from lerobot_tfd.benchmark.state import RUN_STATE_FILE, BCRunState
 from lerobot_tfd.cli import run_cli
 from lerobot_tfd.errors import UserInputError
-from lerobot_tfd.integrity import read_json
+from lerobot_tfd.integrity import IntegrityError, read_json
 from lerobot_tfd.rundir import atomic_write_json, atomic_write_text, check_same_settings
 
 logger = logging.getLogger("lerobot_tfd.benchmark")
@@ -181,6 +181,8 @@ def table_so_far(cfg: BenchmarkConfig, out: Path) -> dict:
                     runs += group
                 else:
                     missing.append(name)
+    if not runs and unreadable:
+        raise IntegrityError(f"{out}: no group to show; " + "; ".join(unreadable.values()))
     if not runs:
         raise ValueError(f"{out}: no (task, view, seed) has finished for every encoder yet")
     table, paired, markdown = build_table(cfg, runs)

@@ -73,16 +73,28 @@ def current_job() -> str | None:
 
 def job_state(job: str) -> str | None:
     """The SLURM state of `job` (`squeue`); None when SLURM does not list it (finished, or no SLURM here)."""
-    if shutil.which("squeue") is None:
-        return None
+    return (job_states([job]) or {}).get(job)
+
+
+def job_states(jobs: list[str]) -> dict[str, str] | None:
+    """{job: SLURM state} of those of `jobs` that `squeue` lists (one call for all; an array task as
+    `<array job>_<task>`); empty when there is no SLURM here; None when squeue did not answer (the controller
+    busy or down: nothing can be said of the jobs then)."""
+    if not jobs or shutil.which("squeue") is None:
+        return {}
     try:
-        out = subprocess.run(
-            ["squeue", "-h", "-j", job, "-o", "%T"], capture_output=True, text=True, timeout=30
-        ).stdout
+        done = subprocess.run(
+            ["squeue", "-h", "-r", "-j", ",".join(jobs), "-o", "%i %T"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
     except (OSError, subprocess.TimeoutExpired):
         return None
-    states = out.split()
-    return states[0] if states else None
+    if done.returncode != 0 and "Invalid job id" not in done.stderr:  # all of them gone: none listed
+        return None
+    states = dict(line.split()[:2] for line in done.stdout.splitlines() if len(line.split()) >= 2)
+    return {job: states[job] for job in jobs if job in states}
 
 
 def holder_alive(holder: Holder) -> bool:
@@ -97,8 +109,10 @@ def holder_alive(holder: Holder) -> bool:
     if holder.host == host_name() and not pid_alive(holder.pid):
         return False
     if holder.job is not None:
-        state = job_state(holder.job)
-        return state is not None and state.split()[0] in _LIVE_JOB_STATES
+        states = job_states([holder.job])
+        if states is None:
+            return True  # squeue did not answer: nothing says the job is gone
+        return states.get(holder.job) in _LIVE_JOB_STATES
     return True
 
 

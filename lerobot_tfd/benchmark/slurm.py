@@ -25,7 +25,7 @@ from typing import Any
 from lerobot_tfd.benchmark.cell import run_cell
 from lerobot_tfd.benchmark.config import BenchmarkConfig
 from lerobot_tfd.benchmark.launchers import LauncherError, SlurmLauncherConfig
-from lerobot_tfd.benchmark.lease import _LIVE_JOB_STATES, job_state
+from lerobot_tfd.benchmark.lease import _LIVE_JOB_STATES, job_states
 from lerobot_tfd.benchmark.plan import Cell, Plan, Stage, run_stage
 from lerobot_tfd.cli import LOG_FORMAT
 from lerobot_tfd.integrity import read_json
@@ -112,10 +112,9 @@ class SlurmRun:
 
     def live_units(self) -> dict[str, str]:
         """{unit id: job} of the units held by jobs that SLURM still lists as alive."""
-        held = {}
+        held, states = {}, self._states(self.jobs)
         for job in self.jobs:
-            state = job_state(job["job_id"])
-            if state is not None and state in _LIVE_JOB_STATES:
+            if states.get(job["job_id"]) in _LIVE_JOB_STATES:
                 held.update({unit: job["job_id"] for unit in job["units"]})
         return held
 
@@ -145,9 +144,9 @@ class SlurmRun:
         """Wait for `jobs` to end; {unit id: why} of the units of the jobs that failed."""
         pending, failures = list(jobs), {}
         while pending:
-            still = []
+            still, states = [], self._states(pending)
             for job in pending:
-                outcome = self._outcome(job)
+                outcome = self._outcome(job, states.get(job["job_id"]))
                 if outcome is None:
                     still.append(job)
                 elif outcome != "done":
@@ -157,8 +156,18 @@ class SlurmRun:
                 time.sleep(self.launcher.poll_s)
         return failures
 
-    def _outcome(self, job: dict) -> str | None:
-        """None while `job` runs, "done", or why it failed."""
+    def _states(self, jobs: list[dict]) -> dict[str, str]:
+        """{job id: state} of the `jobs` squeue lists, asking again while squeue does not answer."""
+        for wait_s in (5, 15, 30, 60, 120):
+            states = job_states([job["job_id"] for job in jobs])
+            if states is not None:
+                return states
+            logger.warning("squeue does not answer; asking again in %d s", wait_s)
+            time.sleep(wait_s)
+        raise RuntimeError("squeue did not answer for 4 minutes: is the SLURM controller up?")
+
+    def _outcome(self, job: dict, state: str | None) -> str | None:
+        """None while `job` runs (`state`: what squeue says of it), "done", or why it failed."""
         sub = submitit.SlurmJob(folder=Path(job["folder"]) / "%j", job_id=job["job_id"])
         if sub.paths.result_pickle.exists():
             try:
@@ -166,12 +175,11 @@ class SlurmRun:
                 return "done"
             except Exception as e:  # noqa: BLE001 -- submitit's FailedJobError carries the job's traceback
                 return f"failed ({_first_line(e)}); job log {sub.paths.stderr}"
-        state = job_state(job["job_id"])
-        if state is not None and state in _LIVE_JOB_STATES:
+        if state in _LIVE_JOB_STATES:
             return None
         time.sleep(1.0)  # the result file may be a moment behind the job's end
         if sub.paths.result_pickle.exists():
-            return self._outcome(job)
+            return self._outcome(job, state)
         state = state or "gone"
         return f"job {job['job_id']} ended without a result (state {state}); job log {sub.paths.stderr}"
 
