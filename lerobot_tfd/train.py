@@ -46,6 +46,7 @@ from lerobot_tfd.train_checkpoints import (
     read_train_config,
     save_checkpoint,
 )
+from lerobot_tfd.train_curves import CURVES_FILE, plot_learning_curves
 from lerobot_tfd.train_progress import EpochSampler, RunningLog, SkipLog, TrainState
 
 logger = logging.getLogger("lerobot_tfd.train")
@@ -600,6 +601,7 @@ def run(cfg: TrainConfig) -> Path:
                 state.history.append({"step": state.step, **{f"val_{k}": v for k, v in val_metrics.items()}})
                 if main:
                     logger.info("validation at step %d: %s", state.step, val_metrics)
+                    plot_learning_curves(state.history, out / CURVES_FILE, title=str(out))
             is_saving_step = state.step % cfg.save_freq == 0 or state.step == cfg.steps
             if is_saving_step:
                 checkpoint(out, cfg, accelerator, trainable, state)
@@ -610,8 +612,11 @@ def run(cfg: TrainConfig) -> Path:
     bar.close()
     if val_loader is not None:
         val_metrics = validate(model, val_loader, accelerator, cfg, state.skips)
+        state.history.append({"step": state.step, **{f"val_{k}": v for k, v in val_metrics.items()}})
         if main:
             logger.info("validation: %s", val_metrics)
+    if main:
+        plot_learning_curves(state.history, out / CURVES_FILE, title=str(out))
     encoder_dir = finish(cfg, out, accelerator, plain, data, state, val_metrics)
     if running.wandb_run:
         running.wandb_run.finish()

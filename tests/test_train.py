@@ -18,6 +18,7 @@ from lerobot_tfd import train as train_mod
 from lerobot_tfd.encoders import MissingWeightsError
 from lerobot_tfd.fusion import FusionConfig
 from lerobot_tfd.train import DataConfig, NonFiniteLossError, TrainConfig, run
+from lerobot_tfd.train_curves import validation_curve
 from lerobot_tfd.train_progress import EpochSampler
 from tests.fho_fixtures import write_fixture
 
@@ -65,7 +66,7 @@ def weights(ckpt: Path) -> dict[str, torch.Tensor]:
 
 def test_interrupted_and_resumed_run_equals_an_uninterrupted_one(fho_root, tmp_path, monkeypatch):
     straight = tmp_path / "straight"
-    run(tiny_cfg(fho_root, straight))
+    run(tiny_cfg(fho_root, straight, eval_freq=2))
 
     real_save = train_mod.save_checkpoint
 
@@ -78,12 +79,12 @@ def test_interrupted_and_resumed_run_equals_an_uninterrupted_one(fho_root, tmp_p
     interrupted = tmp_path / "interrupted"
     monkeypatch.setattr(train_mod, "save_checkpoint", crash_after_step_3)
     with pytest.raises(KeyboardInterrupt):
-        run(tiny_cfg(fho_root, interrupted))
+        run(tiny_cfg(fho_root, interrupted, eval_freq=2))
     monkeypatch.setattr(train_mod, "save_checkpoint", real_save)
     assert (interrupted / "checkpoints" / "last").resolve().name == "000003"
     assert not (interrupted / "encoder").exists()  # nothing looks finished
 
-    run(tiny_cfg(fho_root, interrupted, resume=True))
+    run(tiny_cfg(fho_root, interrupted, resume=True, eval_freq=2))
     a, b = weights(straight / "checkpoints" / "000006"), weights(interrupted / "checkpoints" / "000006")
     assert a.keys() == b.keys()
     assert all(torch.equal(a[k], b[k]) for k in a), [k for k in a if not torch.equal(a[k], b[k])][:5]
@@ -91,6 +92,14 @@ def test_interrupted_and_resumed_run_equals_an_uninterrupted_one(fho_root, tmp_p
     assert not all(torch.equal(a[k], weights(straight / "checkpoints" / "000003")[k]) for k in a)
     state = json.loads((interrupted / "checkpoints" / "000006" / "training_state.json").read_text())
     assert state["step"] == 6 and "sigmas" in state
+    # the learning curve: validation at steps 2 and 4 and at the end, the resumed run's curve whole
+    curves = [
+        validation_curve(json.loads((d / "train_summary.json").read_text())["history"])
+        for d in (straight, interrupted)
+    ]
+    assert [r["step"] for r in curves[0]] == [2, 4, 6] and curves[0] == curves[1]
+    assert {"oscc_accuracy", "pnr_error_official_s", "scod_ap50"} <= set(curves[0][0])
+    assert (interrupted / "learning_curves.png").stat().st_size > 10_000
 
 
 def test_saved_encoder_is_a_plain_tfd_encoder_with_its_story(fho_root, tmp_path):
