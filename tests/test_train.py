@@ -3,6 +3,7 @@ encoder."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -232,6 +233,32 @@ def test_eval_fho_reproduces_the_trainers_validation(fho_root, tmp_path):
     assert model.encoder.backbone_name == "r3m-resnet18" and not model.training
     with pytest.raises(FileNotFoundError, match="no TFD checkpoint"):
         load_run(tmp_path)
+
+
+def test_eval_fho_scores_the_baselines_and_the_frozen_base_decoder_on_the_same_clips(fho_root, tmp_path):
+    from lerobot_tfd.data.baselines import OSCC_BASELINE, SCOD_BASELINE
+    from lerobot_tfd.eval_fho import FROZEN, RUN, EvalFHOConfig, comparison_table, evaluate
+
+    out, frozen = tmp_path / "run", tmp_path / "frozen"
+    run(tiny_cfg(fho_root, out, steps=2, save_freq=2))
+    run(tiny_cfg(fho_root, frozen, steps=2, save_freq=2, freeze_encoder=True))
+    cfg = EvalFHOConfig(run=str(out), split="val", num_workers=0, frozen_base_run=str(frozen), resamples=50)
+    result = evaluate(dataclasses.replace(cfg, scod_resamples=20))
+    assert set(result["compared"]) == {FROZEN, OSCC_BASELINE, "mean keyframe", "centre frame", SCOD_BASELINE}
+    # the frozen-base decoder's numbers are its own evaluation's
+    alone = evaluate(EvalFHOConfig(run=str(frozen), split="val", num_workers=0, baselines=False))
+    assert result["compared"][FROZEN]["oscc_accuracy"] == alone["oscc_accuracy"]
+    table = result["intervals"]
+    for key in ("oscc_accuracy", "pnr_error_official_s", "scod_ap50"):
+        lo, hi = table[RUN][key]["ci95"]
+        assert lo <= table[RUN][key]["value"] <= hi, key
+    diff = table["differences"][OSCC_BASELINE]["oscc_accuracy"]
+    assert diff["value"] == pytest.approx(
+        result["oscc_accuracy"] - result["compared"][OSCC_BASELINE]["oscc_accuracy"]
+    )
+    assert f"| oscc_accuracy | {table[RUN]['oscc_accuracy']['value']:.3f}" in comparison_table(table)
+    with pytest.raises(ValueError, match="that run fine-tuned its encoder"):
+        evaluate(dataclasses.replace(cfg, frozen_base_run=str(out)))
 
 
 def test_unreadable_clips_are_skipped_counted_and_reported(tmp_path):

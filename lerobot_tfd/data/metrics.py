@@ -269,6 +269,33 @@ class FHOMetrics:
         self._seen |= other._seen
         return self
 
+    def sizes(self) -> tuple[int, int]:
+        """(OSCC/PNR clips, SCOD frames) seen so far: the units a bootstrap resamples."""
+        clips = sum(len(p) for p, _ in self._oscc) if self._oscc else sum(len(e["pred"]) for e in self._pnr)
+        return clips, len(self._scod_target)
+
+    def select(self, clips: Sequence[int] | None, frames: Sequence[int] | None) -> FHOMetrics:
+        """A new `FHOMetrics` holding the OSCC/PNR clips `clips` and the SCOD frames `frames` (indices in the
+        order seen, repeats allowed: a bootstrap sample); None leaves that task out."""
+        chosen = FHOMetrics(self.classes)
+        if clips is not None and {"oscc", "pnr"} & self._seen:
+            idx = np.asarray(clips, dtype=np.int64)
+            if "oscc" in self._seen:
+                preds = np.concatenate([p for p, _ in self._oscc])
+                labels = np.concatenate([lab for _, lab in self._oscc])
+                chosen._oscc, chosen._seen = [(preds[idx], labels[idx])], chosen._seen | {"oscc"}
+            if "pnr" in self._seen:
+                keys = set.intersection(*(set(e) for e in self._pnr)) - {"num_frames"}
+                entry = {k: np.concatenate([e[k] for e in self._pnr])[idx] for k in keys}
+                chosen._pnr = [entry | {"num_frames": self._pnr[0]["num_frames"]}]
+                chosen._seen |= {"pnr"}
+        if frames is not None and "scod" in self._seen:
+            chosen._scod_pred = [self._scod_pred[i] for i in frames]
+            chosen._scod_target = [self._scod_target[i] for i in frames]
+            chosen._scod_size = [self._scod_size[i] for i in frames]
+            chosen._seen |= {"scod"}
+        return chosen
+
     @torch.no_grad()
     def update(self, outputs: Mapping[str, Any], batch: Mapping[str, Any]) -> None:
         if "oscc_logits" in outputs:
