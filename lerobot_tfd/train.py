@@ -33,6 +33,7 @@ from torch.utils.data import DataLoader, Subset
 from tqdm import tqdm
 
 from lerobot_tfd.cli import run_cli
+from lerobot_tfd.data.baselines import FHOBaselines
 from lerobot_tfd.data.fho_dataset import EmptySplitError, FHODataset, fho_collate
 from lerobot_tfd.data.metrics import FHOMetrics
 from lerobot_tfd.encoders import check_weights_given, load_encoder
@@ -347,14 +348,20 @@ def build_trainable(cfg: TrainConfig, accelerator: Accelerator | None = None) ->
 
 @torch.no_grad()
 def validate(
-    model: TFDModel, loader: DataLoader, accelerator: Accelerator, cfg: TrainConfig, skips: SkipLog
-) -> dict[str, float]:
+    model: TFDModel,
+    loader: DataLoader,
+    accelerator: Accelerator,
+    cfg: TrainConfig,
+    skips: SkipLog,
+    baselines: FHOBaselines | None = None,
+) -> tuple[dict[str, float], dict[str, dict[str, float]]]:
     """Perceptual metrics on the validation split: every process evaluates its own clips (`build_loaders`)
     with the unwrapped model (no collective inside the loop), then the per-sample results are gathered and
-    merged. Unreadable clips (`--data.skip_bad`) are left out and counted in `skips`."""
+    merged. Unreadable clips (`--data.skip_bad`) are left out and counted in `skips`. With `baselines`, the
+    trivial baselines are scored on the same clips (second result: {baseline: metrics})."""
     model = accelerator.unwrap_model(model)
     model.eval()
-    metrics = FHOMetrics(cfg.decoder.scod_classes)
+    metrics = {"model": FHOMetrics(cfg.decoder.scod_classes)}
     for i, batch in enumerate(loader):
         if cfg.eval_max_batches is not None and i >= cfg.eval_max_batches:
             break
@@ -362,12 +369,20 @@ def validate(
         if "frames" not in batch:
             continue
         out = model(*send_to_device((batch["frames"], batch["keyframe"]), accelerator.device))
-        metrics.update({k: v.float().cpu() for k, v in out.items()}, batch)
+        metrics["model"].update({k: v.float().cpu() for k, v in out.items()}, batch)
+        if baselines is not None:
+            for name, outputs in baselines.outputs(batch, cfg.decoder.num_frames).items():
+                metrics.setdefault(name, FHOMetrics(cfg.decoder.scod_classes)).update(outputs, batch)
     model.train()
-    merged = FHOMetrics(cfg.decoder.scod_classes)
+    merged: dict[str, FHOMetrics] = {}
     for part in gather_object([metrics]):
-        merged.merge(part)
-    return {k: float(v) for k, v in merged.compute().items()}
+        for name, m in part.items():
+            merged.setdefault(name, FHOMetrics(cfg.decoder.scod_classes)).merge(m)
+    results = {name: {k: float(v) for k, v in m.compute().items()} for name, m in merged.items()}
+    return results.pop("model"), results
+
+
+_HEADLINE = ("oscc_accuracy", "pnr_error_official_s", "scod_ap50")
 
 
 def encoder_provenance(
@@ -450,6 +465,7 @@ def finish(
     data: Loaders,
     state: TrainState,
     val_metrics: dict[str, float],
+    val_baselines: dict[str, dict[str, float]],
 ) -> Path:
     """Checksums of every process's weights, the fine-tuned encoder (atomically), the summary, the push.
     `trainable` holds the plain modules."""
@@ -473,6 +489,13 @@ def finish(
     sigmas = criterion.weighting.sigmas()
     encoder = model.encoder
     encoder.fine_tuning = encoder_provenance(cfg, data.train_set, state.step, sigmas, val_metrics)
+    if val_baselines:  # what a model that ignores the frames scores on the same validation clips
+        encoder.fine_tuning["validation_baselines"] = {
+            f"{name}: {k}": round(v, 4)
+            for name, values in val_baselines.items()
+            for k, v in values.items()
+            if k in _HEADLINE and math.isfinite(v)
+        }
     with atomic_dir(encoder_dir, what="encoder") as tmp:
         encoder.save_pretrained(tmp)
     splits = (("train", data.train_set), ("val", data.val_set))
@@ -480,6 +503,7 @@ def finish(
         "steps": state.step,
         "sigmas": sigmas,
         "validation": val_metrics,
+        "validation_baselines": val_baselines,
         "history": state.history,
         "processes": accelerator.num_processes,
         "rank_checksums": rank_checksums,
@@ -577,6 +601,7 @@ def run(cfg: TrainConfig) -> Path:
     running = RunningLog(_wandb(cfg, out, main), main)
     bar = tqdm(total=cfg.steps, initial=state.step, desc="TFD fine-tuning", unit="step", disable=not main)
     val_metrics: dict[str, float] = {}
+    val_baselines: dict[str, dict[str, float]] = {}
     model.train()
     while state.step < cfg.steps:
         for batch in epoch_batches(accelerator, train_loader, data.train_set, state):
@@ -597,7 +622,7 @@ def run(cfg: TrainConfig) -> Path:
                 running.log(state, plain.criterion, trainable.scheduler.get_last_lr()[0], bar)
             is_eval_step = val_loader is not None and 0 < cfg.eval_freq and state.step % cfg.eval_freq == 0
             if is_eval_step and state.step < cfg.steps:
-                val_metrics = validate(model, val_loader, accelerator, cfg, state.skips)
+                val_metrics, _ = validate(model, val_loader, accelerator, cfg, state.skips)
                 state.history.append({"step": state.step, **{f"val_{k}": v for k, v in val_metrics.items()}})
                 if main:
                     logger.info("validation at step %d: %s", state.step, val_metrics)
@@ -611,13 +636,14 @@ def run(cfg: TrainConfig) -> Path:
             state.epoch, state.batch_in_epoch = state.epoch + 1, 0
     bar.close()
     if val_loader is not None:
-        val_metrics = validate(model, val_loader, accelerator, cfg, state.skips)
+        baselines = FHOBaselines.fit(data.train_set)
+        val_metrics, val_baselines = validate(model, val_loader, accelerator, cfg, state.skips, baselines)
         state.history.append({"step": state.step, **{f"val_{k}": v for k, v in val_metrics.items()}})
         if main:
             logger.info("validation: %s", val_metrics)
     if main:
         plot_learning_curves(state.history, out / CURVES_FILE, title=str(out))
-    encoder_dir = finish(cfg, out, accelerator, plain, data, state, val_metrics)
+    encoder_dir = finish(cfg, out, accelerator, plain, data, state, val_metrics, val_baselines)
     if running.wandb_run:
         running.wandb_run.finish()
     accelerator.wait_for_everyone()

@@ -112,6 +112,9 @@ def test_saved_encoder_is_a_plain_tfd_encoder_with_its_story(fho_root, tmp_path)
     assert info["tasks"] == "all" and info["steps"] == 2 and set(info["sigmas"]) == {"oscc", "pnr", "scod"}
     assert info["train_clips"] == {"oscc_pnr_clips": 4, "positives": 2, "scod_frames": 6}
     assert "oscc_accuracy" in info["validation"]
+    assert {"majority class: oscc_accuracy", "centre frame: pnr_error_official_s"} <= set(
+        info["validation_baselines"]
+    )
     card = (encoder_dir / "README.md").read_text()
     assert "Fine-tuned with the Task Fusion Decoder" in card and "| tasks | all |" in card
     summary = json.loads((out / "train_summary.json").read_text())
