@@ -99,3 +99,32 @@ def linear_cka(x: np.ndarray, y: np.ndarray) -> float:
     if norms == 0:
         raise ValueError("linear CKA: an embedding is constant over the frames")
     return float(cross / norms)
+
+
+def _centred_gram(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, np.float64)
+    x = x - x.mean(axis=0)
+    return x @ x.T
+
+
+def _cka_of_grams(k: np.ndarray, l_: np.ndarray) -> float:
+    n = len(k)
+    h = np.eye(n) - 1.0 / n
+    kc, lc = h @ k @ h, h @ l_ @ h
+    denom = np.linalg.norm(kc) * np.linalg.norm(lc)
+    return float((kc * lc).sum() / denom) if denom > 0 else float("nan")
+
+
+def cka_with_interval(x: np.ndarray, y: np.ndarray, episodes: np.ndarray, n_boot: int = 200) -> dict:
+    """`linear_cka(x, y)` with a 95 % interval that resamples whole episodes of the frames (through the
+    frames' Gram matrices: a resample costs N^2, whatever the embedding sizes, which it also reports)."""
+    value = linear_cka(x, y)
+    k, l_ = _centred_gram(x), _centred_gram(y)
+    index = np.arange(len(k))
+
+    def statistic(rows: np.ndarray) -> float:
+        pick = rows[:, 0].astype(np.int64)
+        return _cka_of_grams(k[np.ix_(pick, pick)], l_[np.ix_(pick, pick)])
+
+    lo, hi = bootstrap_ci(index[:, None], np.asarray(episodes), statistic, n_boot=n_boot)
+    return {"value": value, "ci95": [lo, hi], "dims": [int(np.shape(x)[1]), int(np.shape(y)[1])]}

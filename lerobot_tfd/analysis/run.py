@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from lerobot_tfd.analysis import cam as cam_lib
-from lerobot_tfd.analysis import plots, stats
+from lerobot_tfd.analysis import plots, readouts, stats
 from lerobot_tfd.analysis.sources import (
     AnalysisFrames,
     AnalysisInputError,
@@ -217,16 +217,17 @@ def _fmt(value: float | None, ci: list[float] | None = None) -> str:
 def metrics_table(result: dict) -> str:
     lines = [
         "| encoder | CAM mass in boxes, after the change [95% CI] | uniform floor | frames | "
-        "probe balanced acc. [95% CI] | silhouette [95% CI] |",
-        "|---|---|---|---|---|---|",
+        "probe balanced acc. [95% CI] | silhouette [95% CI] | linear CKA to the first [95% CI] |",
+        "|---|---|---|---|---|---|---|",
     ]
     for label, r in result["encoders"].items():
-        mass, sep = r.get("cam_mass"), r["separability"]
+        mass, sep, cka = r.get("cam_mass"), r["separability"], r.get("cka_to_first")
         lines.append(
             f"| {label} | {_fmt(mass['mean'], mass['ci95']) if mass else '--'} | "
             f"{_fmt(mass['floor']) if mass else '--'} | {mass['frames'] if mass else 0} | "
             f"{_fmt(sep['probe_balanced_accuracy'], sep['probe_ci95'])} | "
-            f"{_fmt(sep['silhouette'], sep['silhouette_ci95'])} |"
+            f"{_fmt(sep['silhouette'], sep['silhouette_ci95'])} | "
+            f"{_fmt(cka['value'], cka['ci95']) if cka else '1 (itself)'} |"
         )
     c = result["frames"]
     notes = [
@@ -239,7 +240,9 @@ def metrics_table(result: dict) -> str:
         "image (a uniform map's value).",
         f"Probe: logistic regression on standardised embeddings, {result['probe_folds']}-fold "
         "cross-validation by episode, balanced accuracy (0.5 = chance). Silhouette: Euclidean, in embedding "
-        f"space. Intervals: percentile bootstrap over episodes ({result['n_boot']} resamples).",
+        f"space. Intervals: percentile bootstrap over episodes ({result['n_boot']} resamples). Linear CKA: "
+        "of each encoder's embeddings with the first's on the same frames (1 = the same representation up to "
+        "rotation and scale; defined across embedding sizes; at most 200 resamples).",
     ]
     return "\n".join(lines + notes) + "\n"
 
@@ -303,8 +306,14 @@ def run_analysis(cfg: AnalyzeConfig) -> dict:
         "config": dataclasses.asdict(cfg),
     }
     figures = Figures()
+    first: tuple[str, np.ndarray] | None = None
     for spec, label in zip(cfg.encoders, cfg.labels, strict=True):
-        entry, layer = analyse_encoder(cfg, spec, label, device, frames, rows, figures)
+        entry, layer, emb = analyse_encoder(cfg, spec, label, device, frames, rows, figures)
+        if first is None:
+            first = (label, emb)
+        else:  # how far this encoder's representation is from the first's, on the same frames
+            cka = readouts.cka_with_interval(first[1], emb, frames.episode, n_boot=min(cfg.n_boot, 200))
+            entry["cka_to_first"] = cka | {"against": first[0]}
         result["probe_folds"] = entry["separability"]["probe_folds"]
         if layer is not None:
             result["cam"]["layers"][label] = layer
@@ -335,9 +344,9 @@ def analyse_encoder(
     frames: AnalysisFrames,
     rows: CamRows,
     figures: Figures,
-) -> tuple[dict, str | None]:
-    """One encoder's `metrics.json` entry (embedding, separability, CAM mass, timings) and its CAM layer (None
-    without CAMs); its t-SNE points and grid maps go to `figures`."""
+) -> tuple[dict, str | None, np.ndarray]:
+    """One encoder's `metrics.json` entry (embedding, separability, CAM mass, timings), its CAM layer (None
+    without CAMs) and its embeddings of the frames; its t-SNE points and grid maps go to `figures`."""
     t0 = time.perf_counter()
     encoder = load_analysis_encoder(cfg, spec, label, device)
     emb = cam_lib.embed_frames(encoder, frames.images)
@@ -361,7 +370,7 @@ def analyse_encoder(
         layer = _encoder_cams(cfg, encoder, emb, label, frames, rows, entry, figures)
         timings["cam"] = round(time.perf_counter() - t1, 2)
     entry["timings_s"] = timings
-    return entry, layer
+    return entry, layer, emb
 
 
 def _encoder_cams(

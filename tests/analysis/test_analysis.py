@@ -327,6 +327,12 @@ def test_cli_writes_figures_tables_and_points(tmp_path):
         rows = list(csv.DictReader(f))
     assert len(rows) == 2 * 36 and {r["encoder"] for r in rows} == {"r3m", "mvp"}
     assert "| r3m |" in (out / "metrics.md").read_text()
+    # two backbones of other sizes on the same frames: CKA is defined, below 1, and says which sizes
+    cka = result["encoders"]["mvp"]["cka_to_first"]
+    assert cka["against"] == "r3m" and cka["dims"] == [512, 384] and 0 < cka["value"] < 1
+    assert (
+        cka["ci95"][0] <= cka["value"] <= cka["ci95"][1] and "cka_to_first" not in result["encoders"]["r3m"]
+    )
 
     again = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO_ROOT, timeout=600)
     assert again.returncode != 0 and "already holds an analysis" in again.stderr

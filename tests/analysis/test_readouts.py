@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.stats import ortho_group
 
-from lerobot_tfd.analysis.readouts import linear_cka, paired_probe_difference, state_probe
+from lerobot_tfd.analysis.readouts import cka_with_interval, linear_cka, paired_probe_difference, state_probe
 
 
 def _episodes(n_episodes: int = 10, frames: int = 30) -> np.ndarray:
@@ -38,3 +38,13 @@ def test_linear_cka_is_one_for_the_same_representation_rotated_and_scaled_and_lo
     assert linear_cka(x, rng.normal(size=(300, 20))) < 0.15  # another size, unrelated: defined, near 0
     with pytest.raises(ValueError, match="same frames"):
         linear_cka(x, x[:10])
+
+
+def test_the_cka_interval_resamples_episodes_and_is_one_for_the_same_representation():
+    rng = np.random.default_rng(3)
+    episodes = _episodes(8, 20)
+    x = rng.normal(size=(len(episodes), 10))
+    same = cka_with_interval(x, 2.0 * x, episodes, n_boot=50)
+    assert same["value"] == pytest.approx(1.0) and same["ci95"] == pytest.approx([1.0, 1.0])
+    noisy = cka_with_interval(x, x + rng.normal(size=x.shape), episodes, n_boot=50)
+    assert noisy["ci95"][0] <= noisy["value"] <= noisy["ci95"][1] < 1.0 and noisy["dims"] == [10, 10]
