@@ -37,6 +37,7 @@ from lerobot_tfd.analysis.sources import (
 )
 from lerobot_tfd.cli import run_cli
 from lerobot_tfd.encoders import BACKBONES, load_encoder, locate_encoder
+from lerobot_tfd.envs import metaworld_sim as mw
 from lerobot_tfd.rundir import (
     atomic_file,
     atomic_write_json,
@@ -47,7 +48,8 @@ from lerobot_tfd.rundir import (
 
 logger = logging.getLogger("lerobot_tfd.analysis")
 
-ANALYSES = ("gradcam", "tsne")
+ANALYSES = ("gradcam", "tsne", "state_probe")
+DEFAULT_ANALYSES = ("gradcam", "tsne")  # `state_probe` needs frames with simulator state: asked for by name
 SOURCES = ("sim", "fho", "dataset")
 
 
@@ -109,7 +111,10 @@ class AnalyzeConfig:
         labels: display names (default: derived from `encoders`).
         encoder_weights: label -> original checkpoint to import into a backbone-name encoder.
         image_size: side that backbone-name encoders run at (default: theirs); saved encoders keep their own.
-        analyses: which pictures (`gradcam`, `tsne`); the numbers of both are always computed when possible.
+        analyses: which pictures (`gradcam`, `tsne`); the numbers of both are always computed when possible;
+            `state_probe` adds a ridge probe from each embedding to the simulator's hand and object positions
+            (a LeRobotDataset with `observation.environment_state`: `lerobot-tfd-record
+            --environment_state=true`), held-out R^2 by episode.
         source: `sim`, `fho` or `dataset`, with the options of `sim`, `fho` or `dataset`.
         max_frames: frames analysed in all (spread evenly over the episodes).
         cam: the Grad-CAM options. tsne_perplexity: t-SNE's perplexity (capped at (N - 1) / 3).
@@ -122,7 +127,7 @@ class AnalyzeConfig:
     labels: list[str] | None = None
     encoder_weights: dict[str, str] = field(default_factory=dict)
     image_size: int | None = None
-    analyses: list[str] = field(default_factory=lambda: list(ANALYSES))
+    analyses: list[str] = field(default_factory=lambda: list(DEFAULT_ANALYSES))
     source: str = "sim"
     sim: SimSource = field(default_factory=SimSource)
     fho: FHOSource = field(default_factory=FHOSource)
@@ -294,6 +299,7 @@ def run_analysis(cfg: AnalyzeConfig) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     device = torch.device(cfg.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     frames = _checked_frames(cfg)
+    probe_targets = _probe_targets(cfg, frames)
     t_frames = time.perf_counter() - t_start
     rows = CamRows.of(cfg, frames)
     result: dict = {
@@ -306,14 +312,22 @@ def run_analysis(cfg: AnalyzeConfig) -> dict:
         "config": dataclasses.asdict(cfg),
     }
     figures = Figures()
-    first: tuple[str, np.ndarray] | None = None
+    first: tuple[str, np.ndarray, dict | None] | None = None
     for spec, label in zip(cfg.encoders, cfg.labels, strict=True):
         entry, layer, emb = analyse_encoder(cfg, spec, label, device, frames, rows, figures)
+        if probe_targets is not None:
+            probe = readouts.state_probe(emb, probe_targets[0], frames.episode, n_boot=cfg.n_boot)
+            entry["state_probe"] = {k: probe[k] for k in ("r2", "ci95", "frames")} | {
+                "targets": probe_targets[1]
+            }
         if first is None:
-            first = (label, emb)
+            first = (label, emb, probe if probe_targets is not None else None)
         else:  # how far this encoder's representation is from the first's, on the same frames
             cka = readouts.cka_with_interval(first[1], emb, frames.episode, n_boot=min(cfg.n_boot, 200))
             entry["cka_to_first"] = cka | {"against": first[0]}
+            if probe_targets is not None:
+                diff = readouts.paired_probe_difference(probe, first[2], probe_targets[0], frames.episode)
+                entry["state_probe"]["difference_to_first"] = diff | {"against": first[0]}
         result["probe_folds"] = entry["separability"]["probe_folds"]
         if layer is not None:
             result["cam"]["layers"][label] = layer
@@ -322,6 +336,25 @@ def run_analysis(cfg: AnalyzeConfig) -> dict:
     result["timings_s"]["total"] = round(time.perf_counter() - t_start, 2)
     atomic_write_json(out / "metrics.json", result)
     return result
+
+
+def _probe_targets(cfg: AnalyzeConfig, frames: AnalysisFrames) -> tuple[np.ndarray, list[str]] | None:
+    """(targets, their names) of the state probe -- MetaWorld's hand and object positions where the state
+    names them, else every column -- or None when the probe is not asked for; refused, naming the key, for
+    frames without simulator state (never a probe on something else)."""
+    if "state_probe" not in cfg.analyses:
+        return None
+    if frames.state is None:
+        raise AnalysisInputError(
+            f"--analyses asks for state_probe, but the frames ({frames.source}) carry no simulator state: "
+            "the probe reads `observation.environment_state` of a LeRobotDataset (--source=dataset; "
+            "MetaWorld demonstrations recorded with lerobot-tfd-record --environment_state=true)"
+        )
+    names = frames.state_names or [f"state_{i}" for i in range(frames.state.shape[1])]
+    if set(mw.PROBE_NAMES) <= set(names):
+        cols = [names.index(n) for n in mw.PROBE_NAMES]
+        return frames.state[:, cols], list(mw.PROBE_NAMES)
+    return frames.state, names
 
 
 def _checked_frames(cfg: AnalyzeConfig) -> AnalysisFrames:

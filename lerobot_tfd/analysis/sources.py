@@ -46,6 +46,8 @@ class AnalysisFrames:
         boxes: per frame, the (x, y, width, height) pixel boxes of the interaction region (gripper / hand and
             the object of change); None where they are not known.
         source: a one-line description of where the frames came from.
+        state: (N, k) privileged simulator state of every frame (a LeRobotDataset's
+            `observation.environment_state`), None where the source has none; `state_names` its columns.
     """
 
     images: np.ndarray
@@ -55,6 +57,8 @@ class AnalysisFrames:
     episode_names: list[str]
     boxes: list[list[tuple[float, float, float, float]] | None] = field(default_factory=list)
     source: str = ""
+    state: np.ndarray | None = None
+    state_names: list[str] | None = None
 
     def __post_init__(self) -> None:
         n = len(self.images)
@@ -69,6 +73,8 @@ class AnalysisFrames:
                 raise ValueError(f"`{name}` has {len(value)} entries for {n} images")
         if len(self.boxes) != n:
             raise ValueError(f"`boxes` has {len(self.boxes)} entries for {n} images")
+        if self.state is not None and len(self.state) != n:
+            raise ValueError(f"`state` has {len(self.state)} rows for {n} images")
 
     def __len__(self) -> int:
         return len(self.images)
@@ -87,6 +93,8 @@ class AnalysisFrames:
             episode_names=self.episode_names,
             boxes=[self.boxes[i] for i in index],
             source=self.source,
+            state=None if self.state is None else self.state[index],
+            state_names=self.state_names,
         )
 
     def counts(self) -> dict[str, int]:
@@ -196,6 +204,9 @@ def simulated_episodes(
     return _join(images, after, frame_index, names, boxes, source, max_frames)
 
 
+ENV_STATE = "observation.environment_state"  # LeRobot's key for privileged simulator state
+
+
 # ------------------------------------------------------------------------------------------------ FHO
 def fho_frames(
     root: str | Path, split: str = "val", max_frames: int | None = 200, source: str = "auto"
@@ -300,7 +311,13 @@ def lerobot_frames(
     for i in rows:
         img = ds[i][image_key]  # (3, H, W) float in [0, 1]
         images.append((img.clamp(0, 1) * 255).round().to(torch.uint8).permute(1, 2, 0).numpy())
+    state = state_names = None
+    if ENV_STATE in features:
+        state = np.stack([np.asarray(hf[int(i)][ENV_STATE], dtype=np.float64).reshape(-1) for i in rows])
+        state_names = features[ENV_STATE].get("names")
     return AnalysisFrames(
+        state=state,
+        state_names=list(state_names) if state_names else None,
         images=np.stack(images),
         episode=np.array([chosen.index(int(ep_col[i])) for i in rows]),
         after=np.array(after, dtype=bool),

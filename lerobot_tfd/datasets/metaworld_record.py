@@ -32,6 +32,7 @@ logger = logging.getLogger(__name__)
 
 FPS = 80  # LeRobot's MetaworldEnv config
 DEFAULT_CAMERA_KEY = "observation.image"
+ENV_STATE = "observation.environment_state"  # LeRobot's key (OBS_ENV_STATE)
 
 
 @dataclass
@@ -58,6 +59,9 @@ class RecordConfig:
         steps_after_success: keep recording the expert this many steps after its first success (0: end there,
             as LeRobot's env does; the R3M protocol's 500-step episodes also show what follows success).
         video: store cameras as MP4 video (LeRobot's default codec) instead of PNG images in parquet.
+        environment_state: also store MetaWorld's whole 39-d observation (hand, gripper, objects, goal) as
+            `observation.environment_state` -- privileged simulator state for readouts such as the state probe
+            of `lerobot-tfd-analyze`; `tfd_bc` never takes it as an input.
         overwrite: replace an existing dataset at `root`.
         push_to_hub: upload the dataset to the Hub repo `repo_id` when done.
     """
@@ -75,6 +79,7 @@ class RecordConfig:
     max_steps: int = mw.MAX_EPISODE_STEPS
     steps_after_success: int = 0
     video: bool = False
+    environment_state: bool = False
     overwrite: bool = False
     push_to_hub: bool = False
 
@@ -108,6 +113,8 @@ class RecordConfig:
             )
             for cam in self.cameras:
                 suites._check(cam, views, f"{self.suite} view")
+        if self.environment_state and self.suite != "metaworld":
+            raise ValueError("`environment_state` is recorded for the metaworld suite only")
         if self.n_episodes < 1:
             raise ValueError(f"`n_episodes` must be >= 1, got {self.n_episodes}")
         if not self.cameras:
@@ -143,6 +150,9 @@ def dataset_features(cfg: RecordConfig) -> dict:
         "next.success": {"dtype": "bool", "shape": (1,), "names": None},
         "episode_seed": {"dtype": "int64", "shape": (1,), "names": None},
     }
+    if cfg.environment_state:
+        names = list(mw.OBSERVATION_NAMES)
+        features[ENV_STATE] = {"dtype": "float32", "shape": (len(names),), "names": names}
     return features
 
 
@@ -157,11 +167,18 @@ def rollout_expert(
     for _ in range(max_steps):
         images = renderer.render_all()
         action = np.clip(policy.get_action(obs), -1.0, 1.0).astype(np.float32)
-        state = mw.agent_pos(obs)
+        state, env_state = mw.agent_pos(obs), np.asarray(obs, dtype=np.float32)
         obs, reward, _, truncated, info = env.step(action)
         success = bool(info.get("success", 0))
         frames.append(
-            {"images": images, "state": state, "action": action, "reward": float(reward), "success": success}
+            {
+                "images": images,
+                "state": state,
+                "env_state": env_state,
+                "action": action,
+                "reward": float(reward),
+                "success": success,
+            }
         )
         if success and first_success is None:
             first_success = len(frames)
@@ -218,8 +235,10 @@ def record_metaworld(cfg: RecordConfig) -> Path:
                 bar.set_postfix(failed=len(failed))
                 continue
             for frame in frames:
+                extra = {ENV_STATE: frame["env_state"]} if cfg.environment_state else {}
                 dataset.add_frame(
                     {
+                        **extra,
                         **{keys[cam]: img for cam, img in frame["images"].items()},
                         "observation.state": frame["state"],
                         "action": frame["action"],

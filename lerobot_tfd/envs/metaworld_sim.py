@@ -85,6 +85,16 @@ def reset_env(env: Any, seed: int | None) -> np.ndarray:
     return obs
 
 
+# MetaWorld v3's 39-d observation: the hand, the gripper opening, two objects (position, quaternion), the same
+# 18 values of the previous step, and the goal -- `observation.environment_state` of `lerobot-tfd-record
+# --environment_state=true` (privileged simulator state, for readouts; never a policy input)
+_NOW = ["hand_x", "hand_y", "hand_z", "gripper"]
+_NOW += [f"obj{i}_{c}" for i in (1, 2) for c in ("x", "y", "z", "qw", "qx", "qy", "qz")]
+OBSERVATION_NAMES = _NOW + [f"prev_{n}" for n in _NOW] + ["goal_x", "goal_y", "goal_z"]
+# the hand's and the first object's positions: what the state probe reads
+PROBE_NAMES = ["hand_x", "hand_y", "hand_z", "obj1_x", "obj1_y", "obj1_z"]
+
+
 def agent_pos(raw_obs: np.ndarray) -> np.ndarray:
     """LeRobot's `observation.state` for MetaWorld: hand xyz + gripper opening (`raw_obs[:4]`), float32."""
     return np.asarray(raw_obs[:4], dtype=np.float32)

@@ -7,11 +7,14 @@ encoder, one embedding per camera, proprioception appended, BatchNorm over the w
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamConfig
 from lerobot.utils.constants import OBS_STATE
+
+logger = logging.getLogger(__name__)
 
 ACTIVATIONS = ("tanh", "relu", "gelu")
 VIEW_MISMATCH = ("warn", "error", "ignore")
@@ -175,6 +178,12 @@ class TFDBCConfig(PreTrainedConfig):
         return OBS_STATE in (self.input_features or {})
 
     def validate_features(self) -> None:
+        # privileged simulator state (`observation.environment_state`, recorded for readouts such as the state
+        # probe) is never an input of this policy: dropped here, so neither the model nor its processors see
+        # it
+        for key in [k for k, f in (self.input_features or {}).items() if f.type is FeatureType.ENV]:
+            del self.input_features[key]
+            logger.info("tfd_bc: `%s` (simulator state) is not a policy input; left out", key)
         images = self.image_features
         if not images:
             raise ValueError(
