@@ -416,10 +416,19 @@ def _success_section(d: _Doc, src: Sources, headline: dict) -> None:
 def _perception_section(d: _Doc, summary: dict, perception: dict) -> None:
     d.h(2, "Perception of the fine-tuned model (simulated validation clips)")
     keys = ("oscc_accuracy", "pnr_error_exact_s", "pnr_error_official_s", "scod_ap", "scod_ap50")
-    rows = [["fine-tuned model", *(_fmt(perception[k]) for k in keys)]]
+    compared = dict(summary.get("validation_baselines") or {})
+    intervals = compared.pop("intervals", {})
+
+    def cell(name: str, values: dict, k: str) -> str:
+        if k not in values:
+            return ""
+        ci = intervals.get(name, {}).get(k, {}).get("ci95")
+        return _fmt(values[k]) + (f" [{_fmt(ci[0])}, {_fmt(ci[1])}]" if ci else "")
+
+    rows = [["fine-tuned model", *(cell("model", perception, k) for k in keys)]]
     # what a model that ignores the frames scores on the same clips (fitted on the training annotations)
-    for name, values in (summary.get("validation_baselines") or {}).items():
-        rows.append([f"baseline: {name}", *(_fmt(values[k]) if k in values else "" for k in keys)])
+    for name, values in compared.items():
+        rows.append([f"baseline: {name}", *(cell(name, values, k) for k in keys)])
     d.table(
         [
             "",
@@ -433,8 +442,8 @@ def _perception_section(d: _Doc, summary: dict, perception: dict) -> None:
     )
     d.p(
         "Baselines: the training split's majority OSCC class; its mean keyframe position and the centre "
-        "frame (PNR); its per-class mean box (SCOD). `lerobot-tfd-eval-fho` adds 95 % intervals and the "
-        "frozen-base decoder."
+        "frame (PNR); its per-class mean box (SCOD). In brackets: 95 % bootstrap intervals over the clips "
+        "(SCOD: frames); `lerobot-tfd-eval-fho` adds the frozen-base decoder and the paired differences."
     )
     sigmas = ", ".join(f"{k} {v:.3f}" for k, v in summary["sigmas"].items())
     d.p(f"Uncertainty weights at the end (sigma): {sigmas}; training data: {summary['train_counts']}.")

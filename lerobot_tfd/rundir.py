@@ -119,9 +119,7 @@ def side_folders(final: Path) -> list[tuple[Path, str, int]]:
     final = Path(final)
     if not final.parent.is_dir():
         return []
-    return sorted(
-        side for side in _sides_in(final.parent) if _SIDE.match(side[0].name)["name"] == final.name
-    )
+    return sorted(side for side in _sides_in(final.parent) if _SIDE.match(side[0].name)["name"] == final.name)
 
 
 def _sides_in(folder: Path) -> list[tuple[Path, str, int]]:

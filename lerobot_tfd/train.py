@@ -35,6 +35,7 @@ from tqdm import tqdm
 from lerobot_tfd.cli import run_cli
 from lerobot_tfd.data.baselines import FHOBaselines
 from lerobot_tfd.data.fho_dataset import EmptySplitError, FHODataset, fho_collate
+from lerobot_tfd.data.intervals import metric_intervals
 from lerobot_tfd.data.metrics import FHOMetrics
 from lerobot_tfd.encoders import check_weights_given, load_encoder
 from lerobot_tfd.fusion import FusionConfig, TFDCriterion, TFDModel
@@ -358,7 +359,8 @@ def validate(
     """Perceptual metrics on the validation split: every process evaluates its own clips (`build_loaders`)
     with the unwrapped model (no collective inside the loop), then the per-sample results are gathered and
     merged. Unreadable clips (`--data.skip_bad`) are left out and counted in `skips`. With `baselines`, the
-    trivial baselines are scored on the same clips (second result: {baseline: metrics})."""
+    trivial baselines are scored on the same clips (second result: {baseline: metrics}, and under
+    "intervals" the bootstrap intervals of every metric and of the model's difference to each baseline)."""
     model = accelerator.unwrap_model(model)
     model.eval()
     metrics = {"model": FHOMetrics(cfg.decoder.scod_classes)}
@@ -378,7 +380,9 @@ def validate(
     for part in gather_object([metrics]):
         for name, m in part.items():
             merged.setdefault(name, FHOMetrics(cfg.decoder.scod_classes)).merge(m)
-    results = {name: {k: float(v) for k, v in m.compute().items()} for name, m in merged.items()}
+    results: dict = {name: {k: float(v) for k, v in m.compute().items()} for name, m in merged.items()}
+    if baselines is not None and accelerator.is_main_process:  # 95 % intervals, paired to the model's clips
+        results["intervals"] = metric_intervals(merged, "model")
     return results.pop("model"), results
 
 
@@ -493,6 +497,7 @@ def finish(
         encoder.fine_tuning["validation_baselines"] = {
             f"{name}: {k}": round(v, 4)
             for name, values in val_baselines.items()
+            if name != "intervals"
             for k, v in values.items()
             if k in _HEADLINE and math.isfinite(v)
         }

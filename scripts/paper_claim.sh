@@ -14,7 +14,7 @@
 #      differences against the base (hierarchical bootstrap over seeds and episodes), >= 50 paired episodes
 #      per run at the final evaluation.
 # Knobs (environment): OUT, FHO_ROOT, TASKS (JSON list), VIEW, SEEDS (JSON list), IMAGE_SIZE, FT_STEPS,
-# BC_STEPS, EVAL_EVERY, EVAL_EPISODES, FINAL_EPISODES, EVAL_BATCH, EVAL_ASYNC, DEVICE; STOP_AFTER=encoders stops after 2;
+# BC_STEPS, EVAL_EVERY, EVAL_EPISODES, FINAL_EPISODES, EVAL_BATCH, EVAL_ASYNC, DEVICE, HELDOUT_DEMOS; STOP_AFTER=encoders stops after 2;
 # TABLE_ONLY=true writes bench/results_so_far.md from the (task, seed) groups every encoder has finished (while
 # the run goes on, or after a stop) and trains nothing.
 # Where the cells -- (task, seed) x the three encoders -- run: LAUNCHER=sequential (default, this process),
@@ -40,6 +40,7 @@ EVAL_EVERY="${EVAL_EVERY:-2500}"
 EVAL_EPISODES="${EVAL_EPISODES:-10}"
 FINAL_EPISODES="${FINAL_EPISODES:-50}"
 EVAL_BATCH="${EVAL_BATCH:-10}"
+HELDOUT_DEMOS="${HELDOUT_DEMOS:-5}"  # held-out expert episodes per task: every run's offline action error
 EVAL_ASYNC="${EVAL_ASYNC:-true}"  # async envs: 5.95 vs 5.51 episodes/min at batch 10 here (benchmarks/eval_speed.py)
 DEVICE="${DEVICE:-cpu}"
 BASE=imagenet-efficientnet-lite0
@@ -91,5 +92,5 @@ RESUME=false; [[ -f "$OUT/bench/benchmark_config.json" ]] && RESUME=true
   --suite=metaworld --tasks="$TASKS" --views="[\"$VIEW\"]" --seeds="$SEEDS" --image_size="$IMAGE_SIZE" \
   --steps="$BC_STEPS" --eval_every="$EVAL_EVERY" --eval.n_episodes="$EVAL_EPISODES" \
   --eval.final_n_episodes="$FINAL_EPISODES" --eval.batch_size="$EVAL_BATCH" --eval.async_envs="$EVAL_ASYNC" \
-  --device="$DEVICE" \
+  --device="$DEVICE" --heldout_demos="$HELDOUT_DEMOS" \
   --data_dir="$OUT/demos" --output_dir="$OUT/bench" --resume="$RESUME" "${LAUNCH[@]}"

@@ -73,6 +73,7 @@ def grid(root: Path, name: str, **kw) -> BenchmarkConfig:
         num_workers=0,
         episode_length=40,
         threads_per_run=1,
+        heldout_demos=2,  # the offline action error of every run, on 2 held-out expert episodes
     )
     return BenchmarkConfig(**(args | kw))
 
@@ -135,9 +136,17 @@ def reference(root: Path) -> Path:
 
 
 def test_sequential_grid_reruns_no_cell_and_writes_the_same_tables(root, reference, caplog):
-    # the demonstrations recorded once and the saved encoder's embeddings made once, for both cells
+    # the demonstrations recorded once, the held-out ones once and the saved encoder's embeddings made once
     kept = sorted(p.name for p in (root / "data").iterdir() if not p.name.startswith("."))
-    assert len(kept) == 2 and kept[1].startswith(kept[0] + "_emb_"), kept
+    assert len(kept) == 3 and kept[1].startswith(kept[0] + "_emb_") and "_2heldout50000_" in kept[2], kept
+    # the offline readout: every run's action error on the held-out episodes, beside the mean action
+    results = json.loads((reference / "results.json").read_text())
+    for run in results["runs"]:
+        assert run["offline"]["episodes"] == [0, 1] and len(run["offline"]["policy_mse"]) == 2
+    diff = results["offline"]["tfd"]["difference_to_first"]
+    assert diff["pairs"] == 4 and diff["resampled"] == "training seeds"
+    assert diff["ci95"][0] <= diff["value"] <= diff["ci95"][1]
+    assert "**Offline action error on 2 held-out demonstrations" in (reference / "results.md").read_text()
     assert {r["threads"] for r in cell_records(reference)} == {1}
     tables = (reference / "results.md").read_bytes()
     before = file_times(reference, "runs", "cells")
@@ -318,6 +327,7 @@ def _cli_args(cfg: BenchmarkConfig) -> list[str]:
             for k in ("steps", "eval_every", "demos", "image_size", "episode_length")
         ),
         *(f"--{k}={getattr(cfg, k)}" for k in ("data_dir", "output_dir", "num_workers", "threads_per_run")),
+        f"--heldout_demos={cfg.heldout_demos}",
         *(f"--eval.{k}={v}" for k, v in dataclasses.asdict(cfg.eval).items()),
         "--launcher.type=slurm",
         *sorted(a for a in launcher if not a.startswith("--launcher.setup")),

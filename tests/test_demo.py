@@ -77,11 +77,12 @@ def test_tiny_demo_end_to_end(tmp_path, capsys):
         s = report["success"][label]
         assert f"| tfd_bc on {label} | {s['successes']} / {s['episodes']} | {s['rate']:.3f} |" in md
         assert f"{report['analysis'][label]['cam_mass']:.3f} [" in md
-    assert f"| {val['oscc_accuracy']:.3f} |" in md
     # beside it, the trivial baselines on the same validation clips
     summary = json.loads((out / "finetune" / "train_summary.json").read_text())
     majority = summary["validation_baselines"]["majority class"]["oscc_accuracy"]
-    assert f"| baseline: majority class | {majority:.3f} |" in md
+    assert f"| baseline: majority class | {majority:.3f} [" in md
+    lo, hi = summary["validation_baselines"]["intervals"]["model"]["oscc_accuracy"]["ci95"]
+    assert f"| fine-tuned model | {val['oscc_accuracy']:.3f} [{lo:.3f}, {hi:.3f}] |" in md
     images = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md)
     assert {"training_curves.png", "analysis/gradcam.png", "analysis/tsne.png"} <= set(images)
     html = (out / "report.html").read_text()

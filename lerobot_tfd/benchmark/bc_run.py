@@ -23,11 +23,12 @@ from lerobot.utils.logging_utils import AverageMeter, MetricsTracker
 
 from lerobot_tfd.benchmark.config import Arm, BenchmarkConfig
 from lerobot_tfd.benchmark.evaluation import finish_evaluation
-from lerobot_tfd.benchmark.stages import demo_dataset, embedded_dataset, fixed_weights
+from lerobot_tfd.benchmark.stages import demo_dataset, demo_root, embedded_dataset, fixed_weights
 from lerobot_tfd.benchmark.state import CHECKPOINT, RUN_STATE_FILE, BCRunState, finished_run
 from lerobot_tfd.encoders import available_backbones
 from lerobot_tfd.integrity import read_json
 from lerobot_tfd.policies.tfd_bc import TFDBCConfig, TFDBCPolicy, make_tfd_bc_pre_post_processors
+from lerobot_tfd.policies.tfd_bc.offline_eval import episode_action_errors
 from lerobot_tfd.rundir import atomic_dir, clean_stale_in
 from lerobot_tfd.training_state import STATE_FILE, load_training_state, save_training_state
 
@@ -101,6 +102,14 @@ def run_one(
     frames = None if dataset.meta.camera_keys else InMemoryFrames(dataset)
     name = f"{arm.label} | {task} {view} seed {seed}"
     train_and_evaluate(cfg, run, dataset, frames, envs, seed, run_dir, name)
+    if cfg.heldout_demos and run.state.offline is None:
+        run.state.offline = heldout_action_errors(cfg, run, dataset, task, view)
+        logger.info(
+            "%s | held-out action MSE %.4g (mean action %.4g)",
+            name,
+            float(np.average(run.state.offline["policy_mse"], weights=run.state.offline["frames"])),
+            float(np.average(run.state.offline["mean_action_mse"], weights=run.state.offline["frames"])),
+        )
     policy_config = read_json(run_dir / CHECKPOINT / "config.json", "policy config")
     state = dataclasses.replace(
         run.state, done=True, policy_config=policy_config, threads=torch.get_num_threads()
@@ -109,6 +118,16 @@ def run_one(
     for stale in run_dir.glob("eval_step*.json"):  # episodes of an evaluation already in `evals`
         stale.unlink()
     return state
+
+
+def heldout_action_errors(cfg: BenchmarkConfig, run: Trainee, dataset: Any, task: str, view: str) -> dict:
+    """The trained policy's per-episode action error on the held-out demonstrations of (task, view), beside
+    the mean action of its own training demonstrations (`offline_eval.episode_action_errors`)."""
+    repo_id, root, _ = demo_root(cfg, task, view, heldout=True)
+    held_out = LeRobotDataset(repo_id, root=root)
+    actions = dataset.hf_dataset.select_columns(["action"]).with_format("numpy")[:]["action"]
+    mean_action = torch.as_tensor(np.asarray(actions, dtype=np.float32)).reshape(len(actions), -1).mean(dim=0)
+    return episode_action_errors(run.policy, run.pre, run.post, held_out, mean_action)
 
 
 def build_or_resume(

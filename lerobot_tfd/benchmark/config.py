@@ -83,6 +83,9 @@ class BenchmarkConfig:
         data_dir: where demonstration datasets are kept (shared between runs and benchmarks).
         output_dir: results, curves and per-run checkpoints.
         eval_seed: first environment seed of the evaluations (demos use seeds from 0).
+        heldout_demos: MetaWorld expert episodes recorded from other seeds (from `HELDOUT_SEED`) for the
+            offline action error of every trained policy on frames it never saw, beside the mean action of
+            its training demonstrations (0: none).
         resume: continue the benchmark in `output_dir`.
         device: `cpu`, `cuda`, or null for auto.
         embed: precompute each encoder's embeddings of the demonstrations once (`lerobot-tfd-embed`, kept in
@@ -124,8 +127,13 @@ class BenchmarkConfig:
     launcher: LauncherConfig = field(default_factory=SequentialLauncherConfig)
     threads_per_run: int | None = None
     shard: str | None = None
+    heldout_demos: int = 0
 
     def __post_init__(self) -> None:
+        if self.heldout_demos < 0:
+            raise ValueError(f"`heldout_demos` must be >= 0, got {self.heldout_demos}")
+        if self.heldout_demos and self.suite != "metaworld":
+            raise ValueError("`heldout_demos` are recorded for the metaworld suite only")
         if self.threads_per_run is not None and self.threads_per_run < 1:
             raise ValueError(f"`threads_per_run` must be >= 1, got {self.threads_per_run}")
         parse_shard(self.shard)
@@ -210,6 +218,9 @@ class Arm:
 
 
 CONFIG_FILE = "benchmark_config.json"
+HELDOUT_SEED = (
+    50_000  # first reset seed of the held-out demonstrations (training demos from 0, evals 100_000)
+)
 # What a resumed benchmark must share with the interrupted one (tasks, views and seeds may grow or shrink;
 # the launcher, the threads and the shard may change: the cells compute the same whatever runs them).
 RESUME_KEYS = (

@@ -22,6 +22,7 @@ from lerobot_tfd.benchmark.cell import CELLS_DIR, cell_finished, log_path, run_d
 from lerobot_tfd.benchmark.config import CONFIG_FILE, RESUME_KEYS, Arm, BenchmarkConfig, parse_shard
 from lerobot_tfd.benchmark.lease import Lease, LeaseHeld
 from lerobot_tfd.benchmark.local_pool import run_local, run_sequential
+from lerobot_tfd.benchmark.offline_table import offline_summary
 from lerobot_tfd.benchmark.plan import Plan, make_plan, stage_made
 from lerobot_tfd.benchmark.report import build_table, plot_curves, summarize
 from lerobot_tfd.benchmark.state import RUN_STATE_FILE, BCRunState
@@ -139,6 +140,7 @@ def _write_results(cfg: BenchmarkConfig, out: Path, plan: Plan, seconds: float) 
         "table": table,
         "paired": paired,
         "runs": runs,
+        "offline": offline_summary(cfg, runs),
         "seconds": seconds,
     }
     atomic_write_json(out / "results.json", results)
@@ -222,6 +224,7 @@ def run_record(cfg: BenchmarkConfig, arm: Arm, task: str, view: str, seed: int, 
         "evals": state.evals,
         "summary": summarize(state.evals),
         "policy_config": state.policy_config,
+        "offline": state.offline,
     }
 
 

@@ -52,7 +52,9 @@ def run_sequential(cfg: BenchmarkConfig, plan: Plan) -> dict[str, str]:
 def _needs_failed(unit: Any, failures: dict[str, str]) -> bool:
     """Whether a stage that `unit` needs (same task and view) failed."""
     return any(
-        key.endswith(f"_{unit.task}_{unit.view}") and key != unit.id and key.startswith(("demos_", "embed_"))
+        key.endswith(f"_{unit.task}_{unit.view}")
+        and key != unit.id
+        and key.startswith(("demos_", "heldout_", "embed_"))
         for key in failures
     )
 

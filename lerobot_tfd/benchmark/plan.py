@@ -47,15 +47,16 @@ class Stage:
     task: str
     view: str
     label: str | None = None
+    heldout: bool = False
 
     @property
     def id(self) -> str:
         what = "demos" if self.label is None else "embed_" + self.label.replace("/", "_")
-        return f"{what}_{self.task}_{self.view}"
+        return f"{'heldout' if self.heldout else what}_{self.task}_{self.view}"
 
     def describe(self) -> str:
         what = "demonstrations" if self.label is None else f"embeddings by {self.label}"
-        return f"{what} of {self.task} {self.view}"
+        return f"{'held-out ' if self.heldout else ''}{what} of {self.task} {self.view}"
 
 
 @dataclass(frozen=True)
@@ -84,6 +85,8 @@ def make_plan(cfg: BenchmarkConfig) -> Plan:
     """Every stage and cell of `cfg`: per (task, view), the cells seed by seed."""
     pairs = [(task, view) for task in cfg.tasks for view in cfg.views]
     demos = tuple(Stage(task, view) for task, view in pairs)
+    if cfg.heldout_demos:
+        demos += tuple(Stage(task, view, heldout=True) for task, view in pairs)
     embeds = ()
     if cfg.embed:
         embeds = tuple(
@@ -96,7 +99,7 @@ def make_plan(cfg: BenchmarkConfig) -> Plan:
 def run_stage(cfg: BenchmarkConfig, stage: Stage) -> str:
     """Make (or find made) the stage's dataset; returns its root. Safe to run twice and at once (the stages
     take an exclusive lease)."""
-    repo_id, root = demo_dataset(cfg, stage.task, stage.view)
+    repo_id, root = demo_dataset(cfg, stage.task, stage.view, stage.heldout)
     if stage.label is not None:
         (arm,) = [a for a in cfg.arms() if a.label == stage.label]
         repo_id, root = embedded_dataset(cfg, arm, repo_id, root)
@@ -105,7 +108,7 @@ def run_stage(cfg: BenchmarkConfig, stage: Stage) -> str:
 
 def stage_made(cfg: BenchmarkConfig, stage: Stage) -> bool:
     """Whether the stage's dataset is there already (made by an earlier run; `run_stage` checks it whole)."""
-    _, root, _ = demo_root(cfg, stage.task, stage.view)
+    _, root, _ = demo_root(cfg, stage.task, stage.view, stage.heldout)
     if stage.label is not None:
         (arm,) = [a for a in cfg.arms() if a.label == stage.label]
         _, root = embedded_root(cfg, arm, root)

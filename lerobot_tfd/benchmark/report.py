@@ -12,6 +12,7 @@ from matplotlib.figure import Figure
 from scipy import stats
 
 from lerobot_tfd.benchmark.config import BenchmarkConfig
+from lerobot_tfd.benchmark.offline_table import offline_lines, offline_summary
 from lerobot_tfd.comparison import (
     SEED_COUNTS,
     check_comparable,
@@ -95,6 +96,7 @@ def build_table(cfg: BenchmarkConfig, runs: list[dict]) -> tuple[dict, dict, str
     paired = paired_comparisons(cfg, runs)
     if paired:
         lines += _paired_lines(cfg, paired)
+    lines += offline_lines(cfg, offline_summary(cfg, runs))
     return table, paired, "\n".join(lines) + "\n"
 
 

@@ -10,7 +10,7 @@ import hashlib
 import json
 from pathlib import Path
 
-from lerobot_tfd.benchmark.config import Arm, BenchmarkConfig
+from lerobot_tfd.benchmark.config import HELDOUT_SEED, Arm, BenchmarkConfig
 from lerobot_tfd.benchmark.lease import exclusive
 from lerobot_tfd.datasets.embed import EmbedConfig, embed_dataset
 from lerobot_tfd.datasets.metaworld_record import RecordConfig, record_metaworld
@@ -26,9 +26,11 @@ def _lease_of(out: Path) -> Path:
     return out.with_name(f".{out.name}.lease")
 
 
-def demo_root(cfg: BenchmarkConfig, task: str, view: str) -> tuple[str, Path, int]:
-    """(repo_id, root, steps the expert holds the goal) of the demonstrations of (task, view)."""
-    name = f"{cfg.suite}_{task}_{view}_{cfg.image_size}px_{cfg.demos}demos_{cfg.render}"
+def demo_root(cfg: BenchmarkConfig, task: str, view: str, heldout: bool = False) -> tuple[str, Path, int]:
+    """(repo_id, root, steps the expert holds the goal) of the demonstrations of (task, view) -- or of its
+    held-out demonstrations (`heldout`: `cfg.heldout_demos` episodes from `HELDOUT_SEED` on)."""
+    count = f"{cfg.heldout_demos}heldout{HELDOUT_SEED}" if heldout else f"{cfg.demos}demos"
+    name = f"{cfg.suite}_{task}_{view}_{cfg.image_size}px_{count}_{cfg.render}"
     hold = 0
     if cfg.suite == "metaworld":
         # R3M's demonstrations are whole 500-step episodes: the expert goes on (holding the goal) after
@@ -39,9 +41,10 @@ def demo_root(cfg: BenchmarkConfig, task: str, view: str) -> tuple[str, Path, in
     return f"local/{name}", Path(cfg.data_dir).expanduser() / name, hold
 
 
-def demo_dataset(cfg: BenchmarkConfig, task: str, view: str) -> tuple[str, Path]:
-    """(repo_id, root) of the demonstrations of (task, view), recorded or converted on first use."""
-    repo_id, root, hold = demo_root(cfg, task, view)
+def demo_dataset(cfg: BenchmarkConfig, task: str, view: str, heldout: bool = False) -> tuple[str, Path]:
+    """(repo_id, root) of the demonstrations of (task, view) (`heldout`: its held-out ones), recorded or
+    converted on first use."""
+    repo_id, root, hold = demo_root(cfg, task, view, heldout)
     name = root.name
     if root.exists():
         check_complete(root)
@@ -51,18 +54,21 @@ def demo_dataset(cfg: BenchmarkConfig, task: str, view: str) -> tuple[str, Path]
         if root.exists():  # made by the holder this one waited for
             check_complete(root)
             return repo_id, root
-        _record(cfg, task, view, repo_id, root, hold)
+        _record(cfg, task, view, repo_id, root, hold, heldout)
     return repo_id, root
 
 
-def _record(cfg: BenchmarkConfig, task: str, view: str, repo_id: str, root: Path, hold: int) -> None:
+def _record(
+    cfg: BenchmarkConfig, task: str, view: str, repo_id: str, root: Path, hold: int, heldout: bool = False
+) -> None:
     if cfg.suite == "metaworld":
         record_metaworld(
             RecordConfig(
                 repo_id=repo_id,
                 root=str(root),
                 task=task,
-                n_episodes=cfg.demos,
+                n_episodes=cfg.heldout_demos if heldout else cfg.demos,
+                seed=HELDOUT_SEED if heldout else 0,
                 cameras=[suites.metaworld_camera(view)],
                 image_size=cfg.image_size,
                 render=cfg.render,

@@ -41,6 +41,9 @@ class BCRunState:
         done: every step trained and every evaluation finished.
         policy_config: the trained policy's `config.json` (the paired comparison checks that runs compare).
         threads: torch's threads while the run trained and evaluated (`--threads_per_run`).
+        offline: the trained policy's action error on the held-out demonstrations (`--heldout_demos`):
+            per held-out episode its `policy_mse`, the `mean_action_mse` of the training demonstrations'
+            mean action, and `frames` (None without held-out demonstrations).
     """
 
     step: int = 0
@@ -50,6 +53,7 @@ class BCRunState:
     done: bool = False
     policy_config: dict | None = None
     threads: int | None = None
+    offline: dict | None = None
 
     def to_json(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 from lerobot.configs.policies import PreTrainedConfig
@@ -41,6 +42,41 @@ def load_policy_and_processors(path: str | Path, device: str = "cpu") -> tuple:
         cfg, pretrained_path=str(path), preprocessor_overrides={"device_processor": {"device": device}}
     )
     return policy, pre, post
+
+
+@torch.no_grad()
+def episode_action_errors(
+    policy: TFDBCPolicy, pre: Any, post: Any, held_out: Any, mean_action: torch.Tensor, batch_size: int = 64
+) -> dict[str, list]:
+    """Per episode of the LeRobotDataset `held_out`: the mean squared error of the policy's first predicted
+    action against the demonstrated one, and of the constant `mean_action` (both in the dataset's action
+    units), with the episode's frame count -- {"episodes", "policy_mse", "mean_action_mse", "frames"}."""
+    was_training = policy.training
+    policy.eval()
+    loader = torch.utils.data.DataLoader(held_out, batch_size=batch_size, shuffle=False, num_workers=0)
+    sums: dict[int, list[float]] = {}
+    for batch in loader:
+        target = batch["action"].float().reshape(len(batch["action"]), -1)
+        obs = {k: v for k, v in batch.items() if k.startswith("observation.")}
+        pred = post(policy.predict_action_chunk(pre(obs))[:, 0]).float().cpu().reshape(target.shape)
+        for ep, p_err, m_err in zip(
+            batch["episode_index"].tolist(),
+            ((pred - target) ** 2).mean(dim=1).tolist(),
+            ((mean_action.reshape(1, -1) - target) ** 2).mean(dim=1).tolist(),
+            strict=True,
+        ):
+            entry = sums.setdefault(int(ep), [0.0, 0.0, 0])
+            entry[0] += p_err
+            entry[1] += m_err
+            entry[2] += 1
+    policy.train(was_training)
+    episodes = sorted(sums)
+    return {
+        "episodes": episodes,
+        "policy_mse": [sums[e][0] / sums[e][2] for e in episodes],
+        "mean_action_mse": [sums[e][1] / sums[e][2] for e in episodes],
+        "frames": [sums[e][2] for e in episodes],
+    }
 
 
 @torch.no_grad()
