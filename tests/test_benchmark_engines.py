@@ -93,8 +93,20 @@ def without_timing(out: Path) -> dict:
     return results
 
 
+def _differences(a: object, b: object, where: str = "") -> list[str]:
+    """Where two JSON values differ (paths), for a readable failure."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return [d for k in sorted(set(a) | set(b)) for d in _differences(a.get(k), b.get(k), f"{where}.{k}")]
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        return [
+            d for i, (x, y) in enumerate(zip(a, b, strict=True)) for d in _differences(x, y, f"{where}[{i}]")
+        ]
+    return [] if a == b else [f"{where}: {a!r} != {b!r}"]
+
+
 def assert_same_as(reference: Path, out: Path) -> None:
-    assert without_timing(out) == without_timing(reference)
+    differ = _differences(without_timing(out), without_timing(reference))
+    assert not differ, differ[:10]
     ref_runs = json.loads((reference / "results.json").read_text())["runs"]
     assert [e["successes"] for r in ref_runs for e in r["evals"]] == [
         e["successes"] for r in json.loads((out / "results.json").read_text())["runs"] for e in r["evals"]
@@ -216,10 +228,15 @@ def test_a_worker_killed_mid_cell_is_replaced_and_the_grid_ends_the_same(root, r
     log = (out / "logs" / f"{killed['cell']}.log").read_text()
     assert "attempt 2" in log
     attempts = evaluated_seeds(log, killed["label"], killed["step"])
-    assert len(attempts) == 2 and attempts[1], attempts
-    # the second attempt evaluated only the episodes the first had not saved
+    assert len(attempts) == 2, attempts
+    # the second attempt evaluated only the episodes the first had not saved (none, when the kill came after
+    # the evaluation's last episode was saved), and together they are the evaluation's episodes
+    episodes = 3 if killed["step"] == 4 else 1  # the final evaluation has 3, the one at step 2 one
     assert not set(attempts[1]) & set(killed["seeds"]), (killed, attempts)
-    assert sorted(killed["seeds"] + attempts[1]) == list(range(100_000, 100_003))
+    assert sorted(killed["seeds"] + attempts[1]) == list(range(100_000, 100_000 + episodes)), (
+        killed,
+        attempts,
+    )
     assert_clean(out, root / "data")
 
 

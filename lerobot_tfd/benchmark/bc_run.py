@@ -137,6 +137,9 @@ def build_or_resume(
     and the run's state) when there is one."""
     if ckpt.exists():
         policy = TFDBCPolicy.from_pretrained(str(ckpt), config=None)
+        # the run's own checkpoint is where it resumes from, not what it was made from: a resumed run saves
+        # the config an uninterrupted one saves
+        policy.config.pretrained_path = None
         policy.to(device)
     else:
         size = cfg.image_size if arm.encoder in available_backbones() else None
