@@ -28,7 +28,7 @@ from lerobot_tfd.benchmark.state import CHECKPOINT, RUN_STATE_FILE, BCRunState, 
 from lerobot_tfd.encoders import available_backbones
 from lerobot_tfd.integrity import read_json
 from lerobot_tfd.policies.tfd_bc import TFDBCConfig, TFDBCPolicy, make_tfd_bc_pre_post_processors
-from lerobot_tfd.policies.tfd_bc.offline_eval import episode_action_errors
+from lerobot_tfd.policies.tfd_bc.offline_eval import episode_action_errors, mean_action
 from lerobot_tfd.rundir import atomic_dir, clean_stale_in
 from lerobot_tfd.training_state import STATE_FILE, load_training_state, save_training_state
 
@@ -125,9 +125,7 @@ def heldout_action_errors(cfg: BenchmarkConfig, run: Trainee, dataset: Any, task
     the mean action of its own training demonstrations (`offline_eval.episode_action_errors`)."""
     repo_id, root, _ = demo_root(cfg, task, view, heldout=True)
     held_out = LeRobotDataset(repo_id, root=root)
-    actions = dataset.hf_dataset.select_columns(["action"]).with_format("numpy")[:]["action"]
-    mean_action = torch.as_tensor(np.asarray(actions, dtype=np.float32)).reshape(len(actions), -1).mean(dim=0)
-    return episode_action_errors(run.policy, run.pre, run.post, held_out, mean_action)
+    return episode_action_errors(run.policy, run.pre, run.post, held_out, mean_action(dataset))
 
 
 def build_or_resume(

@@ -12,6 +12,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -91,21 +92,19 @@ def offline_action_error(
     """MSE of the policy's first predicted action vs. the demonstrations on `eval_episodes`, and of the
     train-episode mean action on the same frames (both in the dataset's action units)."""
     policy, pre, post = load_policy_and_processors(policy_path)
-    policy.eval()
     held_out = LeRobotDataset(repo_id, root=dataset_root, episodes=eval_episodes)
     train = LeRobotDataset(repo_id, root=dataset_root, episodes=train_episodes)
-    train_actions = torch.as_tensor(
-        train.hf_dataset.select_columns(["action"]).with_format("numpy")[:]["action"]
+    errors = episode_action_errors(policy, pre, post, held_out, mean_action(train), batch_size)
+    frames = errors["frames"]
+    return OfflineActionError(
+        float(np.average(errors["policy_mse"], weights=frames)),
+        float(np.average(errors["mean_action_mse"], weights=frames)),
+        held_out.num_frames,
+        list(eval_episodes),
     )
-    mean_action = train_actions.float().mean(dim=0)
-    loader = torch.utils.data.DataLoader(held_out, batch_size=batch_size, shuffle=False, num_workers=0)
-    sq_policy = sq_mean = 0.0
-    count = 0
-    for batch in loader:
-        target = batch["action"].float()
-        obs = {k: v for k, v in batch.items() if k.startswith("observation.")}
-        pred = post(policy.predict_action_chunk(pre(obs))[:, 0])
-        sq_policy += float(((pred - target) ** 2).sum())
-        sq_mean += float(((mean_action - target) ** 2).sum())
-        count += target.numel()
-    return OfflineActionError(sq_policy / count, sq_mean / count, held_out.num_frames, list(eval_episodes))
+
+
+def mean_action(dataset: LeRobotDataset) -> torch.Tensor:
+    """The mean action over every frame of `dataset` (what a policy that ignores its inputs would predict)."""
+    actions = dataset.hf_dataset.select_columns(["action"]).with_format("numpy")[:]["action"]
+    return torch.as_tensor(np.asarray(actions, dtype=np.float32)).reshape(len(actions), -1).mean(dim=0)
