@@ -21,7 +21,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
@@ -168,14 +167,12 @@ def _frozen_base(cfg: EvalFHOConfig, decoder: Any, run: dict) -> TFDModel:
 
 def _split_notes(run: FHOMetrics) -> list[str]:
     """What the evaluated split makes of the metrics (one OSCC class: the majority baseline scores 0 or 1)."""
-    labels = [lab for _, lab in run._oscc]
-    if labels:
-        values = {int(v) for v in np.concatenate(labels)}
-        if len(values) == 1:
-            return [
-                f"the evaluated split has one OSCC class only ({values.pop()}): the majority baseline scores "
-                "0 or 1 there, and accuracy cannot tell a model from a constant"
-            ]
+    values = {int(v) for v in run.oscc_labels()}
+    if len(values) == 1:
+        return [
+            f"the evaluated split has one OSCC class only ({values.pop()}): the majority baseline scores "
+            "0 or 1 there, and accuracy cannot tell a model from a constant"
+        ]
     return []
 
 

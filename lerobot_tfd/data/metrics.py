@@ -269,6 +269,10 @@ class FHOMetrics:
         self._seen |= other._seen
         return self
 
+    def oscc_labels(self) -> np.ndarray:
+        """The ground-truth OSCC labels of the clips seen so far, in order."""
+        return np.concatenate([lab for _, lab in self._oscc]) if self._oscc else np.zeros(0, np.int64)
+
     def sizes(self) -> tuple[int, int]:
         """(OSCC/PNR clips, SCOD frames) seen so far: the units a bootstrap resamples."""
         clips = sum(len(p) for p, _ in self._oscc) if self._oscc else sum(len(e["pred"]) for e in self._pnr)

@@ -117,3 +117,16 @@ def test_intervals_cover_the_value_and_a_paired_difference_of_a_model_with_itsel
             {"oscc_logits": good[:10]}, {"oscc_mask": batch["oscc_mask"][:10], "oscc_label": labels[:10]}
         )
         metric_intervals({"model": model, "fewer": fewer}, "model")
+
+
+def test_an_evaluated_split_with_one_oscc_class_is_said():
+    from lerobot_tfd.eval_fho import _split_notes
+
+    one = FHOMetrics()
+    batch = {"oscc_mask": torch.ones(4, dtype=torch.bool), "oscc_label": torch.zeros(4, dtype=torch.int64)}
+    one.update({"oscc_logits": torch.zeros(4, 2)}, batch)
+    assert _split_notes(one) == [
+        "the evaluated split has one OSCC class only (0): the majority baseline scores 0 or 1 there, and "
+        "accuracy cannot tell a model from a constant"
+    ]
+    assert _split_notes(FHOMetrics()) == []
