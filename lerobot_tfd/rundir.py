@@ -131,6 +131,16 @@ def _sides_in(folder: Path) -> list[tuple[Path, str, int]]:
     return found
 
 
+def atomic_remove(path: str | Path) -> None:
+    """Remove the folder `path` so that it is gone under its name at once: one rename to the temporary name
+    `atomic_dir` uses, then the removal. A process killed midway leaves a temporary folder, which the next
+    `clean_stale` / `clean_stale_in` removes -- never a half-deleted folder under the real name."""
+    path = Path(path)
+    doomed = tmp_path(path)
+    os.replace(path, doomed)
+    shutil.rmtree(doomed)
+
+
 def clean_stale(final: Path) -> list[Path]:
     """Remove the temporary folders of `final` left by dead processes (and this one's own, from an earlier
     attempt); put an old output back where a run died between the two renames of its swap. Returns what was

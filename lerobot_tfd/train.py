@@ -45,6 +45,7 @@ from lerobot_tfd.train_checkpoints import (
     Trainable,
     last_checkpoint,
     load_checkpoint,
+    prune_checkpoints,
     read_train_config,
     save_checkpoint,
 )
@@ -109,6 +110,8 @@ class TrainConfig:
         mixed_precision: `auto` (bf16 on a GPU that has it, else fp16 on GPU, none on CPU), `no`, `fp16`,
             `bf16`.
         save_freq, log_freq, eval_freq: in optimizer steps; `eval_freq=0` validates once, at the end.
+        keep_checkpoints: keep only the newest N checkpoints (each holds the model and its optimizer state,
+            ~120 MB for EfficientNet-Lite0 with the decoder); 0 (default) keeps every one, as `lerobot-train`.
         eval_max_batches: cap on validation batches (default: the whole split).
         output_dir: run directory (default `outputs/tfd/<date>_<encoder>_<tasks>`); must be new unless
             `resume`.
@@ -135,6 +138,7 @@ class TrainConfig:
     seed: int = 1000
     log_freq: int = 20
     save_freq: int = 500
+    keep_checkpoints: int = 0
     eval_freq: int = 0
     eval_max_batches: int | None = None
     output_dir: str | None = None
@@ -151,6 +155,8 @@ class TrainConfig:
                 f"`steps`, `batch_size`, `grad_accum_steps` must be >= 1 (got {self.steps}, "
                 f"{self.batch_size}, {self.grad_accum_steps})"
             )
+        if self.keep_checkpoints < 0:
+            raise ValueError(f"`keep_checkpoints` must be >= 0 (0 keeps every one), got {self.keep_checkpoints}")
         if self.scheduler not in ("cosine", "constant"):
             raise ValueError(f"`scheduler` must be 'cosine' or 'constant', got {self.scheduler!r}")
         if self.mixed_precision not in ("auto", "no", "fp16", "bf16"):
@@ -555,6 +561,8 @@ def checkpoint(
         state.last_checkpoint = save_checkpoint(
             out, state.step, plain, state.to_json(skipped), config_to_dict(cfg)
         )
+        if cfg.keep_checkpoints:
+            prune_checkpoints(out, cfg.keep_checkpoints)
     accelerator.wait_for_everyone()
 
 

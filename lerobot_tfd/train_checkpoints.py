@@ -28,7 +28,7 @@ from torch import nn
 from lerobot_tfd.encoders import TFDEncoder
 from lerobot_tfd.fusion import FusionConfig, TFDModel
 from lerobot_tfd.integrity import load_safetensors, read_json
-from lerobot_tfd.rundir import atomic_dir, atomic_symlink
+from lerobot_tfd.rundir import atomic_dir, atomic_remove, atomic_symlink
 from lerobot_tfd.training_state import (
     STATE_FILE,
     load_training_state,
@@ -84,6 +84,24 @@ def save_checkpoint(out: Path, step: int, trainable: Trainable, state: dict[str,
         (tmp / CONFIG_FILE).write_text(json.dumps(config, indent=2) + "\n")
     atomic_symlink(ckpts / LAST, final.name)
     return final
+
+
+def prune_checkpoints(out: Path, keep: int) -> list[Path]:
+    """Remove all but the newest `keep` checkpoints of the run in `out` (never the one `last` points at, which
+    is the newest); returns the removed folders, each removed whole (`rundir.atomic_remove`): a kill midway
+    leaves no half-removed folder under a checkpoint's name."""
+    if keep < 1:
+        raise ValueError(f"prune_checkpoints: keep must be >= 1, got {keep}")
+    ckpts = Path(out) / CHECKPOINTS
+    newest = last_checkpoint(out)
+    numbered = sorted(p for p in ckpts.iterdir() if p.is_dir() and not p.is_symlink() and p.name.isdigit())
+    removed = []
+    for path in numbered[:-keep]:
+        if newest is not None and path.resolve() == newest:
+            continue
+        atomic_remove(path)
+        removed.append(path)
+    return removed
 
 
 def load_checkpoint(path: Path, trainable: Trainable) -> dict[str, Any]:

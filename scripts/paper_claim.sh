@@ -64,7 +64,7 @@ for TASK in all time; do
   [[ "$RESUME" == false && -e "$FT" ]] && rm -rf "$FT"
   "$BIN/lerobot-tfd-train" --encoder="$BASE" --decoder.tasks="$TASK" --decoder.num_frames=8 \
     --data.root="$FHO" --data.image_size="$IMAGE_SIZE" --steps="$FT_STEPS" --batch_size=4 --lr=1e-4 \
-    --log_freq=50 --save_freq=100 --seed=0 --output_dir="$FT" --resume="$RESUME"
+    --log_freq=50 --save_freq=100 --keep_checkpoints=2 --seed=0 --output_dir="$FT" --resume="$RESUME"
 done
 
 [[ "${STOP_AFTER:-}" == encoders ]] && exit 0

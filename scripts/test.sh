@@ -5,6 +5,16 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
+source scripts/lib.sh
+# The suite writes up to about SUITE_DISK_MB under pytest's basetemp at its peak (measured: README, "Tests");
+# say so before a test fails half-way with "No space left on device".
+SUITE_DISK_MB="${SUITE_DISK_MB:-8000}"
+tmp="${TMPDIR:-/tmp}"
+if [ "$(free_mb "$tmp")" -lt "$SUITE_DISK_MB" ]; then
+    echo "[test] error: only $(free_mb "$tmp") MB free under $tmp; the suite needs about $SUITE_DISK_MB MB" \
+         "there at its peak (set TMPDIR to a larger disk, or free some room)" >&2
+    exit 1
+fi
 export MUJOCO_GL="${MUJOCO_GL:-osmesa}" PYOPENGL_PLATFORM="${PYOPENGL_PLATFORM:-osmesa}"
 set +e
 .venv/bin/python -m ruff check lerobot_tfd tests benchmarks

@@ -48,7 +48,7 @@ train() {  # train <folder> [extra flags...]
     t0=$(date +%s)
     "$BIN/lerobot-tfd-train" --encoder="$BASE" --decoder.tasks=all --decoder.num_frames="$FRAMES" \
         --data.root="$FHO" --data.image_size="$IMAGE_SIZE" --steps="$STEPS" --batch_size="$BATCH" --lr="$LR" \
-        --warmup_steps="$WARMUP" --eval_freq="$EVAL_FREQ" --log_freq=50 --save_freq="$EVAL_FREQ" --seed=0 \
+        --warmup_steps="$WARMUP" --eval_freq="$EVAL_FREQ" --log_freq=50 --save_freq="$EVAL_FREQ" --keep_checkpoints=2 --seed=0 \
         --output_dir="$dir" --resume="$resume" "$@"
     echo "$(seconds "$t0")" >> "$OUT/$NAME/$(basename "$dir")_train_s.txt"
 }

@@ -253,3 +253,33 @@ def test_the_benchmarks_run_state_survives_a_kill_during_its_write(tmp_path, mon
         run_benchmark(tiny(tmp_path, resume=True, launcher=SequentialLauncherConfig(max_requeues=0), **arms))
     log = (tmp_path / "bench" / "logs" / "drawer-open-v3_top_seed0.log").read_text()
     assert "training_state.json: this benchmark checkpoint's training state is not valid JSON" in log
+
+
+def test_pruning_keeps_the_newest_checkpoints_and_a_cut_short_removal_is_cleaned(tmp_path, monkeypatch):
+    """`prune_checkpoints` removes the oldest numbered folders, never `last`'s target; a removal killed
+    between its rename and its deletion leaves only a temporary folder, which the next start cleans."""
+    from lerobot_tfd import rundir
+    from lerobot_tfd.rundir import atomic_symlink, clean_stale_in
+    from lerobot_tfd.train_checkpoints import prune_checkpoints
+
+    ckpts = tmp_path / "checkpoints"
+    for step in (1, 2, 3, 4):
+        (ckpts / f"{step:06d}").mkdir(parents=True)
+        (ckpts / f"{step:06d}" / "model.safetensors").write_bytes(b"w" * step)
+    atomic_symlink(ckpts / "last", "000002")  # e.g. a resumed run whose newest save is not the highest number
+    removed = prune_checkpoints(tmp_path, keep=1)
+    assert [p.name for p in removed] == ["000001", "000003"]
+    assert sorted(p.name for p in ckpts.iterdir()) == ["000002", "000004", "last"]
+    with pytest.raises(ValueError, match="keep must be >= 1"):
+        prune_checkpoints(tmp_path, keep=0)
+
+    def killed(path, *args, **kwargs):
+        raise KeyboardInterrupt("killed while removing")
+
+    monkeypatch.setattr(rundir.shutil, "rmtree", killed)
+    with pytest.raises(KeyboardInterrupt):
+        rundir.atomic_remove(ckpts / "000004")
+    monkeypatch.undo()
+    assert not (ckpts / "000004").exists() and [p.name for p in ckpts.glob(".000004.tmp-*")]
+    clean_stale_in(ckpts)
+    assert sorted(p.name for p in ckpts.iterdir()) == ["000002", "last"]

@@ -409,7 +409,8 @@ def test_interrupted_in_a_later_epoch_resumes_exactly(fho_root, tmp_path, monkey
     9: the resumed run ends with the weights of an uninterrupted one, bit for bit, and the half-written
     checkpoint folder is removed when the run starts again."""
     straight = tmp_path / "straight"
-    run(tiny_cfg(fho_root, straight, steps=12, save_freq=1))
+    run(tiny_cfg(fho_root, straight, steps=12, save_freq=1, keep_checkpoints=2))
+    assert sorted(p.name for p in (straight / "checkpoints").iterdir()) == ["000011", "000012", "last"]
 
     real_save, real_save_file = train_mod.save_checkpoint, train_checkpoints.save_file
     interrupted = tmp_path / "interrupted"
@@ -422,7 +423,7 @@ def test_interrupted_in_a_later_epoch_resumes_exactly(fho_root, tmp_path, monkey
 
     monkeypatch.setattr(train_mod, "save_checkpoint", crash_after_step_7)
     with pytest.raises(KeyboardInterrupt):
-        run(tiny_cfg(fho_root, interrupted, steps=12, save_freq=1))
+        run(tiny_cfg(fho_root, interrupted, steps=12, save_freq=1, keep_checkpoints=2))
     monkeypatch.setattr(train_mod, "save_checkpoint", real_save)
     state = json.loads((interrupted / "checkpoints" / "last" / "training_state.json").read_text())
     assert (state["step"], state["epoch"], state["batch_in_epoch"]) == (7, 1, 2)
@@ -438,13 +439,13 @@ def test_interrupted_in_a_later_epoch_resumes_exactly(fho_root, tmp_path, monkey
 
     monkeypatch.setattr(train_checkpoints, "save_file", crash_inside_the_checkpoint_of_step_9)
     with pytest.raises(KeyboardInterrupt):
-        run(tiny_cfg(fho_root, interrupted, steps=12, save_freq=1, resume=True))
+        run(tiny_cfg(fho_root, interrupted, steps=12, save_freq=1, keep_checkpoints=2, resume=True))
     monkeypatch.setattr(train_checkpoints, "save_file", real_save_file)
     ckpts = interrupted / "checkpoints"
     assert calls["n"] == 1 and (ckpts / "last").resolve().name == "000008"
     assert [p.name for p in ckpts.glob(".000009.tmp-*")] and not (ckpts / "000009").exists()
 
-    run(tiny_cfg(fho_root, interrupted, steps=12, save_freq=1, resume=True))
+    run(tiny_cfg(fho_root, interrupted, steps=12, save_freq=1, keep_checkpoints=2, resume=True))
     assert not list(ckpts.glob(".*.tmp-*"))  # the half-written checkpoint is gone
     a, b = weights(straight / "checkpoints" / "000012"), weights(ckpts / "000012")
     assert all(torch.equal(a[k], b[k]) for k in a), [k for k in a if not torch.equal(a[k], b[k])][:5]
@@ -494,7 +495,8 @@ def test_killed_with_sigkill_after_the_first_epoch_resumes_exactly(fho_root, tmp
             "--data.num_workers=0",
             "--data.val_split=null",
         ]
-        steps = ["--steps=13", "--batch_size=2", "--save_freq=1", "--log_freq=13", "--lr=1e-3", "--seed=7"]
+        steps = ["--steps=13", "--batch_size=2", "--save_freq=1", "--keep_checkpoints=2", "--log_freq=13"]
+        steps += ["--lr=1e-3", "--seed=7"]
         return [
             exe,
             "--encoder=r3m-resnet18",
@@ -535,6 +537,7 @@ def test_killed_with_sigkill_after_the_first_epoch_resumes_exactly(fho_root, tmp
         in resumed.stderr
     )
     assert not list((killed / "checkpoints").glob(".*.tmp-*"))  # a checkpoint the kill cut short is gone
+    assert sorted(p.name for p in (killed / "checkpoints").iterdir()) == ["000012", "000013", "last"]
     a, b = (
         weights(tmp_path / "straight" / "checkpoints" / "000013"),
         weights(killed / "checkpoints" / "000013"),
