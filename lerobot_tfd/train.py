@@ -156,7 +156,7 @@ class TrainConfig:
                 f"{self.batch_size}, {self.grad_accum_steps})"
             )
         if self.keep_checkpoints < 0:
-            raise ValueError(f"`keep_checkpoints` must be >= 0 (0 keeps every one), got {self.keep_checkpoints}")
+            raise ValueError(f"`keep_checkpoints` must be >= 0 (0 keeps all), got {self.keep_checkpoints}")
         if self.scheduler not in ("cosine", "constant"):
             raise ValueError(f"`scheduler` must be 'cosine' or 'constant', got {self.scheduler!r}")
         if self.mixed_precision not in ("auto", "no", "fp16", "bf16"):
