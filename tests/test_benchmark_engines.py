@@ -150,7 +150,8 @@ def reference(root: Path) -> Path:
 def test_sequential_grid_reruns_no_cell_and_writes_the_same_tables(root, reference, caplog):
     # the demonstrations recorded once, the held-out ones once and the saved encoder's embeddings made once
     kept = sorted(p.name for p in (root / "data").iterdir() if not p.name.startswith("."))
-    assert len(kept) == 3 and kept[1].startswith(kept[0] + "_emb_") and "_2heldout50000_" in kept[2], kept
+    assert len(kept) == 4 and kept[1].startswith(kept[0] + "_emb_"), kept
+    assert "_2heldout50000state_" in kept[2] and kept[3].startswith(kept[2] + "_emb_"), kept
     # the offline readout: every run's action error on the held-out episodes, beside the mean action
     results = json.loads((reference / "results.json").read_text())
     for run in results["runs"]:
@@ -159,6 +160,13 @@ def test_sequential_grid_reruns_no_cell_and_writes_the_same_tables(root, referen
     assert diff["pairs"] == 4 and diff["resampled"] == "training seeds"
     assert diff["ci95"][0] <= diff["value"] <= diff["ci95"][1]
     assert "**Offline action error on 2 held-out demonstrations" in (reference / "results.md").read_text()
+    # the representation readouts: of the saved encoder only (the random backbone is another net per seed)
+    readouts = results["readouts"]
+    assert list(readouts["encoders"]) == ["tfd"] and "random weights" in readouts["skipped"]["base"]
+    row = readouts["per_task_view"][f"{TASK} {VIEW}"]["tfd"]
+    assert row["targets"] == ["hand_x", "hand_y", "hand_z", "obj1_x", "obj1_y", "obj1_z"]
+    assert row["ci95"][0] <= row["state_probe_r2"] <= row["ci95"][1] and row["frames"] > 0
+    assert "**Representation readouts on 2 held-out demonstrations" in (reference / "results.md").read_text()
     assert {r["threads"] for r in cell_records(reference)} == {1}
     tables = (reference / "results.md").read_bytes()
     before = file_times(reference, "runs", "cells")
@@ -168,6 +176,35 @@ def test_sequential_grid_reruns_no_cell_and_writes_the_same_tables(root, referen
     assert (reference / "results.md").read_bytes() == tables
     assert file_times(reference, "runs", "cells") == before  # nothing trained, evaluated or recorded again
     assert_clean(reference, root / "data")
+
+
+def test_readouts_pair_the_same_frames_and_an_encoder_against_itself_is_cka_1(root, reference):
+    """Three arms, two of them the same saved encoder: the same embeddings (one shared stage), so their probe
+    difference is 0 and their CKA 1 exactly; another encoder's CKA is below 1. Training demonstrations (no
+    simulator state) are refused, naming the key."""
+    from lerobot_tfd.benchmark.plan import make_plan, run_stage
+    from lerobot_tfd.benchmark.readouts_table import ReadoutInputError, heldout_embeddings, readout_summary
+
+    torch.manual_seed(11)
+    TFDEncoder.from_backbone("r3m-resnet18", image_size=32).save_pretrained(root / "other" / "encoder")
+    saved = str(root / "tfd_run")
+    arms = {"encoders": [saved, saved, str(root / "other")], "labels": ["a", "a2", "b"], "encoder_weights": {}}
+    cfg = grid(root, "readouts", **arms)
+    for stage in make_plan(cfg).stages():
+        if stage.heldout:
+            run_stage(cfg, stage)
+    summary = readout_summary(cfg)
+    rows = summary["per_task_view"][f"{TASK} {VIEW}"]
+    assert rows["a2"]["state_probe_r2"] == rows["a"]["state_probe_r2"]
+    assert rows["a2"]["difference_to_first"] == {"r2_difference": 0.0, "ci95": [0.0, 0.0]}
+    assert rows["a2"]["cka_to_first"]["value"] == pytest.approx(1.0, abs=1e-9)
+    assert rows["b"]["cka_to_first"]["value"] < 0.999
+    lo, hi = rows["b"]["cka_to_first"]["ci95"]
+    assert lo <= rows["b"]["cka_to_first"]["value"] <= hi
+    assert summary["encoders"]["a2"]["difference_to_first"]["value"] == 0.0
+    train_embedded = next(p for p in (root / "data").iterdir() if "_2demos_" in p.name and "_emb_" in p.name)
+    with pytest.raises(ReadoutInputError, match="observation.environment_state"):
+        heldout_embeddings(train_embedded)
 
 
 def test_two_local_workers_run_cells_at_once_with_the_same_results(root, reference):

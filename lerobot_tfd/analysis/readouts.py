@@ -18,7 +18,7 @@ import numpy as np
 from lerobot_tfd.analysis.stats import bootstrap_ci
 
 
-def _r2(pred: np.ndarray, target: np.ndarray) -> float:
+def r2(pred: np.ndarray, target: np.ndarray) -> float:
     """R^2 averaged over the target dimensions (each standardised by its own variance); NaN without spread."""
     sst = ((target - target.mean(axis=0)) ** 2).sum(axis=0)
     sse = ((target - pred) ** 2).sum(axis=0)
@@ -65,8 +65,8 @@ def state_probe(
     pred = held_out_predictions(embeddings, y, episodes, alpha, folds)
     rows = np.concatenate([pred, y], axis=1)
     k = y.shape[1]
-    lo, hi = bootstrap_ci(rows, np.asarray(episodes), lambda r: _r2(r[:, :k], r[:, k:]), n_boot=n_boot)
-    return {"r2": _r2(pred, y), "ci95": [lo, hi], "frames": len(y), "dims": k, "predictions": pred}
+    lo, hi = bootstrap_ci(rows, np.asarray(episodes), lambda r: r2(r[:, :k], r[:, k:]), n_boot=n_boot)
+    return {"r2": r2(pred, y), "ci95": [lo, hi], "frames": len(y), "dims": k, "predictions": pred}
 
 
 def paired_probe_difference(
@@ -79,7 +79,7 @@ def paired_probe_difference(
     rows = np.concatenate([a["predictions"], b["predictions"], y], axis=1)
 
     def diff(r: np.ndarray) -> float:
-        return _r2(r[:, :k], r[:, 2 * k :]) - _r2(r[:, k : 2 * k], r[:, 2 * k :])
+        return r2(r[:, :k], r[:, 2 * k :]) - r2(r[:, k : 2 * k], r[:, 2 * k :])
 
     lo, hi = bootstrap_ci(rows, np.asarray(episodes), diff, n_boot=n_boot)
     return {"r2_difference": diff(rows), "ci95": [lo, hi]}

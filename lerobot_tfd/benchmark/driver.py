@@ -24,6 +24,7 @@ from lerobot_tfd.benchmark.lease import Lease, LeaseHeld
 from lerobot_tfd.benchmark.local_pool import run_local, run_sequential
 from lerobot_tfd.benchmark.offline_table import offline_summary
 from lerobot_tfd.benchmark.plan import Plan, make_plan, stage_made
+from lerobot_tfd.benchmark.readouts_table import readout_lines, readout_summary
 from lerobot_tfd.benchmark.report import build_table, plot_curves, summarize
 from lerobot_tfd.benchmark.state import RUN_STATE_FILE, BCRunState
 from lerobot_tfd.cli import run_cli
@@ -134,6 +135,8 @@ def _write_results(cfg: BenchmarkConfig, out: Path, plan: Plan, seconds: float) 
         for arm in cfg.arms()
     ]
     table, paired, markdown = build_table(cfg, runs)
+    readouts = readout_summary(cfg)
+    markdown += "\n".join(readout_lines(cfg, readouts)) + "\n" * bool(readouts)
     atomic_write_text(out / "results.md", markdown)
     results = {
         "config": config_record(cfg),
@@ -141,6 +144,7 @@ def _write_results(cfg: BenchmarkConfig, out: Path, plan: Plan, seconds: float) 
         "paired": paired,
         "runs": runs,
         "offline": offline_summary(cfg, runs),
+        "readouts": readouts,
         "seconds": seconds,
     }
     atomic_write_json(out / "results.json", results)
@@ -188,13 +192,17 @@ def table_so_far(cfg: BenchmarkConfig, out: Path) -> dict:
     if not runs:
         raise ValueError(f"{out}: no (task, view, seed) has finished for every encoder yet")
     table, paired, markdown = build_table(cfg, runs)
+    readouts = {}
+    if all(stage_made(cfg, s) for s in make_plan(cfg).embeds if s.heldout):
+        readouts = readout_summary(cfg)
+        markdown += "\n".join(readout_lines(cfg, readouts)) + "\n" * bool(readouts)
     if missing:
         markdown += f"\n_Not finished yet (left out): {', '.join(missing)}._\n"
     for name, why in unreadable.items():
         markdown += f"\n_{name}: a run state cannot be read: {why}_\n"
     atomic_write_text(out / "results_so_far.md", markdown)
     results = {"config": config_record(cfg), "table": table, "paired": paired, "runs": runs}
-    results |= {"missing": missing, "unreadable": unreadable}
+    results |= {"readouts": readouts, "missing": missing, "unreadable": unreadable}
     atomic_write_json(out / "results_so_far.json", results)
     return results
 

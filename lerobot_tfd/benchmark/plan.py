@@ -1,5 +1,6 @@
 """The benchmark as a plan of work units: the shared stages -- demonstrations per (task, view), then
-embeddings per (encoder, task, view) -- and the cells, (task, view, training seed) x every encoder. A cell
+embeddings per (encoder, task, view) (of the held-out demonstrations too, with `--heldout_demos`) -- and the
+cells, (task, view, training seed) x every encoder. A cell
 keeps a paired group whole: every encoder of one (task, view, seed) trains and evaluates in one cell, on the
 same start states, so a grid stopped part-way leaves whole groups for `--table_only`.
 
@@ -52,7 +53,9 @@ class Stage:
     @property
     def id(self) -> str:
         what = "demos" if self.label is None else "embed_" + self.label.replace("/", "_")
-        return f"{'heldout' if self.heldout else what}_{self.task}_{self.view}"
+        if self.heldout:
+            what = "heldout" if self.label is None else "heldout_" + what
+        return f"{what}_{self.task}_{self.view}"
 
     def describe(self) -> str:
         what = "demonstrations" if self.label is None else f"embeddings by {self.label}"
@@ -89,9 +92,12 @@ def make_plan(cfg: BenchmarkConfig) -> Plan:
         demos += tuple(Stage(task, view, heldout=True) for task, view in pairs)
     embeds = ()
     if cfg.embed:
-        embeds = tuple(
-            Stage(task, view, arm.label) for task, view in pairs for arm in cfg.arms() if fixed_weights(arm)
-        )
+        fixed = [arm for arm in cfg.arms() if fixed_weights(arm)]
+        embeds = tuple(Stage(task, view, arm.label) for task, view in pairs for arm in fixed)
+        if cfg.heldout_demos:  # the representation readouts (`readouts_table`) read these
+            embeds += tuple(
+                Stage(task, view, arm.label, heldout=True) for task, view in pairs for arm in fixed
+            )
     cells = tuple(Cell(task, view, seed) for task, view in pairs for seed in cfg.seeds)
     return Plan(demos, embeds, cells)
 

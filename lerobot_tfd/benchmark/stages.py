@@ -1,7 +1,7 @@
 """The shared stages of a benchmark: the demonstrations of each (task, view) and each encoder's embeddings of
-them. Each is kept in `data_dir` (shared between runs and benchmarks), made once under an exclusive lease
-(`lease.exclusive`): of any number of drivers and cells that need it at once, one makes it and the others
-wait, then read it."""
+them (of the held-out ones too, with `--heldout_demos`: the representation readouts read those). Each is kept
+in `data_dir` (shared between runs and benchmarks), made once under an exclusive lease (`lease.exclusive`): of
+any number of drivers and cells that need it at once, one makes it and the others wait, then read it."""
 
 from __future__ import annotations
 
@@ -28,8 +28,9 @@ def _lease_of(out: Path) -> Path:
 
 def demo_root(cfg: BenchmarkConfig, task: str, view: str, heldout: bool = False) -> tuple[str, Path, int]:
     """(repo_id, root, steps the expert holds the goal) of the demonstrations of (task, view) -- or of its
-    held-out demonstrations (`heldout`: `cfg.heldout_demos` episodes from `HELDOUT_SEED` on)."""
-    count = f"{cfg.heldout_demos}heldout{HELDOUT_SEED}" if heldout else f"{cfg.demos}demos"
+    held-out demonstrations (`heldout`: `cfg.heldout_demos` episodes from `HELDOUT_SEED` on, recorded with the
+    simulator's state for the representation readouts)."""
+    count = f"{cfg.heldout_demos}heldout{HELDOUT_SEED}state" if heldout else f"{cfg.demos}demos"
     name = f"{cfg.suite}_{task}_{view}_{cfg.image_size}px_{count}_{cfg.render}"
     hold = 0
     if cfg.suite == "metaworld":
@@ -73,6 +74,7 @@ def _record(
                 image_size=cfg.image_size,
                 render=cfg.render,
                 steps_after_success=hold,
+                environment_state=heldout,
             )
         )
     else:
