@@ -188,8 +188,8 @@ def test_readouts_pair_the_same_frames_and_an_encoder_against_itself_is_cka_1(ro
     torch.manual_seed(11)
     TFDEncoder.from_backbone("r3m-resnet18", image_size=32).save_pretrained(root / "other" / "encoder")
     saved = str(root / "tfd_run")
-    arms = {"encoders": [saved, saved, str(root / "other")], "labels": ["a", "a2", "b"], "encoder_weights": {}}
-    cfg = grid(root, "readouts", **arms)
+    arms = {"encoders": [saved, saved, str(root / "other")], "labels": ["a", "a2", "b"]}
+    cfg = grid(root, "readouts", encoder_weights={}, **arms)
     for stage in make_plan(cfg).stages():
         if stage.heldout:
             run_stage(cfg, stage)
