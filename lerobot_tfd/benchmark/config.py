@@ -85,7 +85,8 @@ class BenchmarkConfig:
         eval_seed: first environment seed of the evaluations (demos use seeds from 0).
         heldout_demos: MetaWorld expert episodes recorded from other seeds (from `HELDOUT_SEED`) for the
             offline action error of every trained policy on frames it never saw, beside the mean action of
-            its training demonstrations (0: none).
+            its training demonstrations, and (with `embed`) the representation readouts of every fixed-weight
+            encoder -- state probe and CKA (`readouts_table`); recorded with the simulator state (0: none).
         resume: continue the benchmark in `output_dir`.
         device: `cpu`, `cuda`, or null for auto.
         embed: precompute each encoder's embeddings of the demonstrations once (`lerobot-tfd-embed`, kept in
