@@ -7,7 +7,8 @@
 #   scripts/tfd_budget.sh                       # into outputs/tfd_budget
 #   STEPS=4000 LR=3e-4 NAME=lr3e-4 scripts/tfd_budget.sh   # another budget beside it, same clips
 #
-# Knobs (environment): OUT, NAME (the run's folder), TASKS (JSON list of lerobot-tfd-synth tasks),
+# Knobs (environment): OUT, NAME (the run's folder), DATA (the clips' folder in OUT; clips made with other
+# settings than asked are refused, never reused), TASKS (JSON list of lerobot-tfd-synth tasks),
 # TRAIN_ROLLOUTS, VAL_ROLLOUTS, TRAIN_PERTURBED, VAL_PERTURBED, IMAGE_SIZE, FRAMES, STEPS, BATCH, LR, WARMUP,
 # EVAL_FREQ, FROZEN=false to skip the frozen-base run. Writes <OUT>/<NAME>/summary.md: the wall times, the
 # final metrics with their intervals against every baseline, and the curve (<OUT>/<NAME>/tfd/learning_curves.png).
@@ -30,13 +31,26 @@ mkdir -p "$OUT/$NAME"
 log() { printf '\033[1m[budget]\033[0m %s\n' "$*"; }
 seconds() { local t0=$1; echo $(( $(date +%s) - t0 )); }
 
-FHO="$OUT/sim_fho_${IMAGE_SIZE}px"
+FHO="$OUT/${DATA:-sim_fho_${IMAGE_SIZE}px}"
+SYNTH_WANT="{\"tasks\": $TASKS, \"train_rollouts\": ${TRAIN_ROLLOUTS:-8}, \"val_rollouts\": ${VAL_ROLLOUTS:-4}, \
+\"train_perturbed\": ${TRAIN_PERTURBED:-3}, \"val_perturbed\": ${VAL_PERTURBED:-2}, \"image_size\": $IMAGE_SIZE, \
+\"window\": 32}"
+if [[ -f "$FHO/meta.json" ]]; then  # clips made with other knobs are never used in their place
+    "$BIN/python" - "$FHO/meta.json" "$SYNTH_WANT" <<'PY'
+import json, sys
+made, want = json.load(open(sys.argv[1]))["config"], json.loads(sys.argv[2])
+differ = [f"{k}: {made.get(k)!r} there, {v!r} asked" for k, v in want.items() if made.get(k) != v]
+if differ:
+    sys.exit(f"[budget] error: {sys.argv[1]} holds clips made with other settings ({'; '.join(differ)}): "
+             "set DATA=<another folder name> (or OUT) for these")
+PY
+fi
 if [[ ! -f "$FHO/meta.json" ]]; then
     t0=$(date +%s)
     "$BIN/lerobot-tfd-synth" --out="$FHO" --overwrite=true --seed=0 --image_size="$IMAGE_SIZE" --window=32 \
         --tasks="$TASKS" --train_rollouts="${TRAIN_ROLLOUTS:-8}" --val_rollouts="${VAL_ROLLOUTS:-4}" \
         --train_perturbed="${TRAIN_PERTURBED:-3}" --val_perturbed="${VAL_PERTURBED:-2}"
-    echo "synth_s=$(seconds "$t0")" > "$OUT/synth_time.txt"
+    echo "synth_s=$(seconds "$t0")" > "$FHO.synth_time.txt"
 fi
 
 train() {  # train <folder> [extra flags...]
