@@ -3,18 +3,21 @@
 # MetaWorld manipulation?  Base = the ImageNet EfficientNet-Lite0 (real weights); against it the same base
 # fine-tuned with TFD on all three tasks (`all`) and on the temporal task alone (`time`).
 #
-#   scripts/paper_claim.sh                      # everything, into outputs/paper_claim (~4 h on a 2-core CPU)
+#   scripts/paper_claim.sh                      # everything, into outputs/paper_claim (~6 h on a 2-core CPU)
 #   OUT=/data/claim scripts/paper_claim.sh      # elsewhere; rerun the same command to resume after a stop
 #
 # Steps (each resumes or is skipped when done):
 #   1. lerobot-tfd-synth  -- simulated FHO clips (FHO_ROOT=<Ego4D FHO> fine-tunes on real Ego4D instead);
-#   2. lerobot-tfd-train  -- fine-tuning of the base, --decoder.tasks=all and --decoder.tasks=time;
+#   2. lerobot-tfd-train  -- fine-tuning of the base, --decoder.tasks=all and --decoder.tasks=time (with their
+#      learning curves), then lerobot-tfd-eval-fho: each one's perceptual metrics beside the trivial baselines;
 #   3. lerobot-tfd-benchmark -- the three encoders x 3 MetaWorld tasks x one view x 3 training seeds, R3M's
 #      protocol on embedded demonstrations; every policy evaluated on the same start states, paired
 #      differences against the base (hierarchical bootstrap over seeds and episodes), >= 50 paired episodes
-#      per run at the final evaluation.
-# Knobs (environment): OUT, FHO_ROOT, TASKS (JSON list), VIEW, SEEDS (JSON list), IMAGE_SIZE, FT_STEPS,
-# BC_STEPS, EVAL_EVERY, EVAL_EPISODES, FINAL_EPISODES, EVAL_BATCH, EVAL_ASYNC, DEVICE, HELDOUT_DEMOS; STOP_AFTER=encoders stops after 2;
+#      per run at the final evaluation; with HELDOUT_DEMOS, every run's offline action error and every
+#      encoder's state probe and CKA on held-out demonstrations.
+# Knobs (environment): OUT, FHO_ROOT, TASKS (JSON list), VIEW, SEEDS (JSON list), IMAGE_SIZE, FT_STEPS, FT_BATCH,
+# FT_LR, FT_WARMUP, FT_EVAL_FREQ, BC_STEPS, EVAL_EVERY, EVAL_EPISODES, FINAL_EPISODES, EVAL_BATCH, EVAL_ASYNC,
+# DEVICE, HELDOUT_DEMOS; STOP_AFTER=encoders stops after 2;
 # TABLE_ONLY=true writes bench/results_so_far.md from the (task, seed) groups every encoder has finished (while
 # the run goes on, or after a stop) and trains nothing.
 # Where the cells -- (task, seed) x the three encoders -- run: LAUNCHER=sequential (default, this process),
@@ -34,7 +37,13 @@ TASKS="${TASKS:-[\"hammer-v3\", \"button-press-topdown-v3\", \"drawer-open-v3\"]
 VIEW="${VIEW:-left}"
 SEEDS="${SEEDS:-[0, 1, 2]}"
 IMAGE_SIZE="${IMAGE_SIZE:-112}"
-FT_STEPS="${FT_STEPS:-500}"
+# The fine-tuning budget of the budget search (scripts/tfd_budget.sh, benchmarks/results/tfd_budget_2026-12-24):
+# 1500 steps at batch 8, AdamW 3e-4 with 100 warm-up steps and a cosine decay, on simulated clips of six tasks.
+FT_STEPS="${FT_STEPS:-1500}"
+FT_BATCH="${FT_BATCH:-8}"
+FT_LR="${FT_LR:-3e-4}"
+FT_WARMUP="${FT_WARMUP:-100}"
+FT_EVAL_FREQ="${FT_EVAL_FREQ:-150}"  # the learning curves (validation OSCC / PNR / SCOD every so many steps)
 BC_STEPS="${BC_STEPS:-5000}"
 EVAL_EVERY="${EVAL_EVERY:-2500}"
 EVAL_EPISODES="${EVAL_EPISODES:-10}"
@@ -48,12 +57,14 @@ export MUJOCO_GL="${MUJOCO_GL:-osmesa}" HF_HUB_OFFLINE=1
 TABLE_ONLY="${TABLE_ONLY:-false}"
 mkdir -p "$OUT"
 
-# 1. the fine-tuning clips
+# 1. the fine-tuning clips (those of the budget search)
+FT_TASKS='["drawer-open-v3", "button-press-topdown-v3", "door-open-v3", "window-open-v3", "drawer-close-v3",
+  "faucet-open-v3"]'
 FHO="${FHO_ROOT:-$OUT/sim_fho}"
 if [[ "$TABLE_ONLY" != true && -z "${FHO_ROOT:-}" && ! -f "$FHO/meta.json" ]]; then
   "$BIN/lerobot-tfd-synth" --out="$FHO" --overwrite=true --seed=0 --image_size="$IMAGE_SIZE" --window=32 \
-    --tasks='["drawer-open-v3", "button-press-topdown-v3", "door-open-v3", "window-open-v3"]' \
-    --train_rollouts=4 --val_rollouts=2 --train_perturbed=1 --val_perturbed=1
+    --tasks="$FT_TASKS" \
+    --train_rollouts=8 --val_rollouts=4 --train_perturbed=3 --val_perturbed=2
 fi
 
 # 2. the two fine-tuned encoders
@@ -63,8 +74,15 @@ for TASK in all time; do
   RESUME=false; [[ -d "$FT/checkpoints/last" ]] && RESUME=true
   [[ "$RESUME" == false && -e "$FT" ]] && rm -rf "$FT"
   "$BIN/lerobot-tfd-train" --encoder="$BASE" --decoder.tasks="$TASK" --decoder.num_frames=8 \
-    --data.root="$FHO" --data.image_size="$IMAGE_SIZE" --steps="$FT_STEPS" --batch_size=4 --lr=1e-4 \
-    --log_freq=50 --save_freq=100 --keep_checkpoints=2 --seed=0 --output_dir="$FT" --resume="$RESUME"
+    --data.root="$FHO" --data.image_size="$IMAGE_SIZE" --steps="$FT_STEPS" --batch_size="$FT_BATCH" \
+    --lr="$FT_LR" --warmup_steps="$FT_WARMUP" --eval_freq="$FT_EVAL_FREQ" --log_freq=50 \
+    --save_freq="$FT_EVAL_FREQ" --keep_checkpoints=2 --seed=0 --output_dir="$FT" --resume="$RESUME"
+done
+# ... and what each learned: its perceptual metrics on the validation clips beside the trivial baselines
+for TASK in all time; do
+  [[ -f "$OUT/tfd_$TASK/eval_val.json" || "$TABLE_ONLY" == true ]] && continue
+  "$BIN/lerobot-tfd-eval-fho" --run="$OUT/tfd_$TASK" --split=val --num_workers=2 \
+    --output="$OUT/tfd_$TASK/eval_val.json" > "$OUT/tfd_$TASK/eval_val.txt"
 done
 
 [[ "${STOP_AFTER:-}" == encoders ]] && exit 0
