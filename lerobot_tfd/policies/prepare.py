@@ -21,6 +21,7 @@ from lerobot_tfd.encoders import TFDEncoder
 from lerobot_tfd.envs import views
 from lerobot_tfd.policies.card import encoder_tags
 from lerobot_tfd.policies.embeddings import (
+    EmbeddingsMismatchError,
     adopt_embeddings,
     check_embedding_identity,
     read_embeddings_record,
@@ -28,11 +29,18 @@ from lerobot_tfd.policies.embeddings import (
 from lerobot_tfd.policies.policy_encoder import build_encoder
 
 
-def prepare_config(config: Any, dataset_meta: Any = None) -> TFDEncoder:
+def prepare_config(config: Any, dataset_meta: Any = None, embeddings_ok: bool = True) -> TFDEncoder:
     """Fill in `config`'s derived fields (see the module docstring), validating its features once the
-    embeddings are adopted, and return the encoder that had to be built to know what it resolved to."""
+    embeddings are adopted, and return the encoder that had to be built to know what it resolved to. A policy
+    that needs the images themselves (`embeddings_ok=False`: its backbone's map, not one embedding) refuses a
+    `lerobot-tfd-embed` dataset."""
     root = dataset_meta.root if dataset_meta is not None else None
     embeddings = read_embeddings_record(root) if root is not None else None
+    if embeddings is not None and not embeddings_ok:
+        raise EmbeddingsMismatchError(
+            f"{root} is a lerobot-tfd-embed dataset (one embedding per frame): {config.type} needs its "
+            "encoder's dense map, so it trains on the images -- pass the source dataset"
+        )
     if embeddings is not None:
         adopt_embeddings(config, embeddings, root)
     config.validate_features()

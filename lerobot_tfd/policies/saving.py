@@ -16,11 +16,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import torch
-from safetensors import SafetensorError
+from safetensors import SafetensorError, safe_open
 
 from lerobot_tfd.integrity import IntegrityError, check_hash, read_json, sha256_file
-from lerobot_tfd.policies.eval_encoder import EvalEncoder
 from lerobot_tfd.policies.policy_encoder import loading_saved_policy
 
 
@@ -30,7 +28,9 @@ class HashCheckedSaving:
 
     name: str
     config: Any
-    eval_encoder: EvalEncoder
+    # state-dict prefixes every key of which a checkpoint must hold: LeRobot loads with strict=False, which
+    # would leave a missing backbone tensor at its random initialisation with only a log line
+    required_prefixes: tuple[str, ...] = ()
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path: Any, **kwargs: Any) -> Any:
@@ -48,6 +48,8 @@ class HashCheckedSaving:
         `config.weights_sha256`."""
         check_hash(model_file, model.config.weights_sha256, "the policy's config.json (`weights_sha256`)")
         try:
+            if cls.required_prefixes:
+                _check_required_keys(model, model_file, cls.required_prefixes)
             return super()._load_as_safetensor(model, model_file, map_location, strict)
         except SafetensorError as e:
             raise IntegrityError(
@@ -55,10 +57,26 @@ class HashCheckedSaving:
                 "save the policy again"
             ) from e
 
+    def prepare_saving(self) -> None:
+        """Called before the weights are written (`tfd_bc`: the standard memory layout)."""
+
     def _save_pretrained(self, save_directory: Path, *args: Any, **kwargs: Any) -> None:
         """LeRobot's saving (of contiguous weights), then the content hash of `model.safetensors` into
         `config.json`."""
-        self.eval_encoder.set_layout(torch.contiguous_format)
+        self.prepare_saving()
         super()._save_pretrained(save_directory, *args, **kwargs)
         self.config.weights_sha256 = sha256_file(Path(save_directory) / "model.safetensors")
         self.config._save_pretrained(save_directory)
+
+
+def _check_required_keys(model: Any, model_file: str, prefixes: tuple[str, ...]) -> None:
+    """Refuse a checkpoint that lacks a tensor of `model` under one of `prefixes`, naming them."""
+    with safe_open(model_file, framework="pt") as f:
+        have = set(f.keys())
+    want = [k for k in model.state_dict() if k.startswith(prefixes)]
+    missing = [k for k in want if k not in have]
+    if missing:
+        raise IntegrityError(
+            f"{model_file}: {len(missing)} of the {len(want)} backbone tensors are missing (e.g. "
+            f"{', '.join(missing[:3])}): the {model.name} policy cannot be rebuilt from it -- save it again"
+        )

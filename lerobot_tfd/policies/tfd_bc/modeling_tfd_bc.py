@@ -227,6 +227,10 @@ class TFDBCPolicy(HashCheckedSaving, PreTrainedPolicy):
             info["cache_hit_rate"] = self._batch_hits / self._batch_lookups  # of this batch
         return loss, info
 
+    def prepare_saving(self) -> None:
+        """Weights are saved in the standard memory layout."""
+        self.eval_encoder.set_layout(torch.contiguous_format)
+
     # ------------------------------------------------------------------------------------------ Hub
     def generate_model_card(self, *args: Any, **kwargs: Any) -> Any:
         """LeRobot's card with a section naming the visual encoder (`policies.card`). LeRobot 0.6 calls this
