@@ -9,8 +9,8 @@ import json
 
 import pytest
 import timm
-from huggingface_hub import ModelCard
 import torch
+from huggingface_hub import ModelCard
 from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
 from lerobot.policies.act.configuration_act import ACTConfig
 from lerobot.policies.act.modeling_act import ACTPolicy
