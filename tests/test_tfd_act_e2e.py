@@ -2,8 +2,8 @@
 --policy.type=tfd_act --policy.encoder=<a lerobot-tfd-train output>` -> `--resume=true` -> `lerobot-eval` on
 the package's `tfd_metaworld` and on LeRobot's `metaworld`; the saved policy through `make_policy` too.
 Runs on both LeRobot releases (the compatibility job). Episodes are short: `--env.episode_length` of
-`tfd_metaworld`, and on LeRobot 0.7 the eval loop's own `--eval.max_episode_steps` (0.6 runs LeRobot's 500-step
-episode)."""
+`tfd_metaworld`, and on LeRobot 0.7 the eval loop's own `--eval.max_episode_steps`
+(0.6 runs LeRobot's 500-step episode)."""
 
 from __future__ import annotations
 
