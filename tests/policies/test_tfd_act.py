@@ -21,6 +21,8 @@ from lerobot_tfd.encoders.efficientnet import wheel_to_timm
 from lerobot_tfd.integrity import IntegrityError, sha256_file
 from lerobot_tfd.policies import TFDACTConfig, TFDACTPolicy
 
+pytestmark = pytest.mark.lerobot_compat  # ACT's code is the same in both releases: checked on both
+
 IN_MEAN, IN_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
 SMALL = dict(
     dim_model=64,
