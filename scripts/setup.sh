@@ -22,5 +22,5 @@ install_system_packages
 # second virtualenv, .venv-lerobot061, with LeRobot 0.6.1.)
 LEROBOT_VERSION="${LEROBOT_VERSION:-0.7.1}"
 make_venv "$VENV"
-pip_install "$VENV" -e ".[test]" "lerobot[dataset,training,metaworld]==$LEROBOT_VERSION"
+pip_install "$VENV" -e ".[test]" "lerobot[dataset,training,metaworld,diffusion]==$LEROBOT_VERSION"
 log "ready: $("$VENV/bin/python" -c 'import lerobot, torch, lerobot_tfd; print(f"lerobot {lerobot.__version__}, torch {torch.__version__}, lerobot_tfd {lerobot_tfd.__version__}")')"

@@ -13,7 +13,7 @@ t0=$(date +%s)
 install_system_packages
 make_venv "$VENV"
 seed_torch_from "$(pwd)/.venv" "$VENV"
-pip_install "$VENV" -e ".[test]" "lerobot[dataset,training,metaworld]==0.6.1"
+pip_install "$VENV" -e ".[test]" "lerobot[dataset,training,metaworld,diffusion]==0.6.1"
 log "ready: $("$VENV/bin/python" -c 'import lerobot, torch; print(f"lerobot {lerobot.__version__}, torch {torch.__version__}")') (install $(( $(date +%s) - t0 )) s)"
 export MUJOCO_GL="${MUJOCO_GL:-osmesa}" PYOPENGL_PLATFORM="${PYOPENGL_PLATFORM:-osmesa}"
 set +e
