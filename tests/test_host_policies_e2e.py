@@ -139,3 +139,93 @@ def test_record_train_resume_eval_tfd_act(tmp_path):
         )
         info = json.loads((eval_dir / "eval_info.json").read_text())
         assert info["overall"]["n_episodes"] == 1 and 0.0 <= info["overall"]["pc_success"] <= 100.0
+
+
+def test_record_train_eval_tfd_diffusion_and_stock_act_alongside(tmp_path):
+    """`tfd_diffusion` through `lerobot-train` and `lerobot-eval`; with the plugin installed, stock `act`
+    still trains, saves and evaluates as before (its config is LeRobot's, its backbone a torchvision
+    ResNet)."""
+    root = tmp_path / "demos"
+    run(
+        [
+            str(BIN / "lerobot-tfd-record"),
+            "--task=drawer-open-v3",
+            "--n_episodes=2",
+            f"--image_size={SIZE}",
+            "--render=fast",
+            f"--root={root}",
+            "--repo_id=local/drawer_diff",
+        ],
+        tmp_path,
+    )
+    data = [
+        "--dataset.repo_id=local/drawer_diff",
+        f"--dataset.root={root}",
+        "--batch_size=4",
+        "--num_workers=0",
+    ]
+    small_unet = ["--policy.down_dims=[32, 64]", "--policy.horizon=8", "--policy.n_action_steps=4"]
+    policies = {
+        "tfd_diffusion": [
+            "--policy.type=tfd_diffusion",
+            "--policy.encoder=r3m-resnet18",
+            "--policy.encoder_weights=random",
+            f"--policy.encoder_image_size={SIZE}",
+            "--policy.num_inference_steps=4",
+            "--policy.noise_scheduler_type=DDIM",
+            *small_unet,
+        ],
+        "act": [
+            "--policy.type=act",
+            "--policy.pretrained_backbone_weights=null",
+            "--policy.dim_model=64",
+            "--policy.dim_feedforward=128",
+            "--policy.chunk_size=10",
+            "--policy.n_action_steps=10",
+        ],
+    }
+    for name, flags in policies.items():
+        out_dir = tmp_path / f"train_{name}"
+        run(
+            [
+                str(BIN / "lerobot-train"),
+                *flags,
+                "--policy.device=cpu",
+                "--policy.push_to_hub=false",
+                *data,
+                "--steps=2",
+                "--save_freq=2",
+                f"--output_dir={out_dir}",
+                *offline_train_flags(),
+            ],
+            tmp_path,
+        )
+        ckpt = out_dir / "checkpoints" / "last" / "pretrained_model"
+        config = json.loads((ckpt / "config.json").read_text())
+        assert config["type"] == name
+        if name == "act":
+            assert (
+                config["vision_backbone"] == "resnet18"
+                and config["normalization_mapping"]["VISUAL"] == "MEAN_STD"
+            )
+        else:
+            assert config["resolved_encoder"]["backbone"] == "r3m-resnet18"
+        eval_dir = tmp_path / f"eval_{name}"
+        run(
+            [
+                str(BIN / "lerobot-eval"),
+                f"--policy.path={ckpt}",
+                "--policy.device=cpu",
+                "--env.type=tfd_metaworld",
+                "--env.task=drawer-open-v3",
+                f"--env.image_size={SIZE}",
+                "--env.episode_length=12",
+                "--eval.n_episodes=1",
+                "--eval.batch_size=1",
+                "--eval.use_async_envs=false",
+                f"--output_dir={eval_dir}",
+            ],
+            tmp_path,
+        )
+        info = json.loads((eval_dir / "eval_info.json").read_text())
+        assert info["overall"]["n_episodes"] == 1, name
