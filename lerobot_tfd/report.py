@@ -182,6 +182,18 @@ def _inline(text: str) -> str:
 # ---------------------------------------------------------------------------------------------- the numbers
 LABELS = ("base", "tfd")  # the demo's two policies / encoders
 
+# The budget search the demo's fine-tuning is read against (its validation at the end; tested against the
+# committed `eval_val.json`): fusion fine-tuning of the ImageNet EfficientNet-Lite0 at 112 px on simulated
+# clips of six tasks, where SCOD and PNR were still improving when the schedule ended.
+BUDGET_SEARCH = {
+    "results": "benchmarks/results/tfd_budget_2026-12-24",
+    "steps": 1500,
+    "batch_size": 8,
+    "oscc_accuracy": 1.0,
+    "pnr_error_official_s": 0.150,
+    "scod_ap50": 0.223,
+}
+
 
 @dataclass
 class Sources:
@@ -331,7 +343,7 @@ def render(src: Sources, headline: dict) -> None:
     _headline(d, headline)
     _intro(d, src.settings, headline)
     _success_section(d, src, headline)
-    _perception_section(d, src.summary, headline["perception"])
+    _perception_section(d, src.summary, headline["perception"], _finetune_batch(src.out))
     _curves_section(d, src)
     _analysis_section(d, src, headline["analysis"])
     _reproduce_section(d, src.demo["steps"], headline["seconds"])
@@ -413,7 +425,13 @@ def _success_section(d: _Doc, src: Sources, headline: dict) -> None:
     )
 
 
-def _perception_section(d: _Doc, summary: dict, perception: dict) -> None:
+def _finetune_batch(out: Path) -> int | None:
+    """The fine-tuning's batch size, from its run's `train_config.json` (None when that is not there)."""
+    path = out / "finetune" / "train_config.json"
+    return json.loads(path.read_text()).get("batch_size") if path.is_file() else None
+
+
+def _perception_section(d: _Doc, summary: dict, perception: dict, batch_size: int | None = None) -> None:
     d.h(2, "Perception of the fine-tuned model (simulated validation clips)")
     keys = ("oscc_accuracy", "pnr_error_exact_s", "pnr_error_official_s", "scod_ap", "scod_ap50")
     compared = dict(summary.get("validation_baselines") or {})
@@ -444,6 +462,16 @@ def _perception_section(d: _Doc, summary: dict, perception: dict) -> None:
         "Baselines: the training split's majority OSCC class; its mean keyframe position and the centre "
         "frame (PNR); its per-class mean box (SCOD). In brackets: 95 % bootstrap intervals over the clips "
         "(SCOD: frames); `lerobot-tfd-eval-fho` adds the frozen-base decoder and the paired differences."
+    )
+    b = BUDGET_SEARCH
+    seen = f" at batch {batch_size} ({summary.get('steps', 0) * batch_size} clips)" if batch_size else ""
+    d.p(
+        f"How far from the plateau: this demo fine-tuned for {summary.get('steps')} steps{seen} to fit its "
+        f"time budget. The budget search ({b['results']}: {b['steps']} steps at batch {b['batch_size']}, "
+        f"{b['steps'] * b['batch_size']} clips, on clips of six tasks) reached OSCC "
+        f"{b['oscc_accuracy']:.3f}, PNR error {b['pnr_error_official_s']:.3f} s and SCOD AP50 {b['scod_ap50']:.3f} on its validation "
+        "clips, and even there PNR and SCOD had not flattened: this demo's encoder is short of the plateau "
+        "by at least that much (its clips differ, so the numbers compare only roughly)."
     )
     sigmas = ", ".join(f"{k} {v:.3f}" for k, v in summary["sigmas"].items())
     d.p(f"Uncertainty weights at the end (sigma): {sigmas}; training data: {summary['train_counts']}.")

@@ -83,6 +83,10 @@ def test_tiny_demo_end_to_end(tmp_path, capsys):
     assert f"| baseline: majority class | {majority:.3f} [" in md
     lo, hi = summary["validation_baselines"]["intervals"]["model"]["oscc_accuracy"]["ci95"]
     assert f"| fine-tuned model | {val['oscc_accuracy']:.3f} [{lo:.3f}, {hi:.3f}] |" in md
+    # ... and how far from the budget search's plateau its encoder is
+    steps = summary["steps"]
+    assert f"this demo fine-tuned for {steps} steps at batch 2 ({2 * steps} clips)" in md
+    assert "The budget search (benchmarks/results/tfd_budget_2026-12-24: 1500 steps at batch 8" in md
     images = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md)
     assert {"training_curves.png", "analysis/gradcam.png", "analysis/tsne.png"} <= set(images)
     html = (out / "report.html").read_text()
@@ -201,3 +205,15 @@ def test_a_base_without_weights_is_refused_at_config_time_and_random_is_passed_o
     assert "--policy.encoder_weights=random" in by_name["bc_base"]
     assert not any("encoder_weights" in a for a in by_name["bc_tfd"])  # the fine-tuned encoder has its own
     assert '--encoder_weights={"base": "random"}' in by_name["analysis"]
+
+
+def test_the_budget_search_the_report_cites_is_the_committed_one():
+    """The report's reference numbers (`report.BUDGET_SEARCH`) are the committed run's final validation."""
+    from lerobot_tfd.report import BUDGET_SEARCH
+
+    root = Path(__file__).resolve().parents[1] / BUDGET_SEARCH["results"]
+    measured = json.loads((root / "eval_val.json").read_text())
+    config = json.loads((root / "train_config.json").read_text())
+    assert (config["steps"], config["batch_size"]) == (BUDGET_SEARCH["steps"], BUDGET_SEARCH["batch_size"])
+    for key in ("oscc_accuracy", "pnr_error_official_s", "scod_ap50"):
+        assert round(measured[key], 3) == BUDGET_SEARCH[key], key
