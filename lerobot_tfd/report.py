@@ -470,8 +470,9 @@ def _perception_section(d: _Doc, summary: dict, perception: dict, batch_size: in
         f"time budget. The budget search ({b['results']}: {b['steps']} steps at batch {b['batch_size']}, "
         f"{b['steps'] * b['batch_size']} clips, on clips of six tasks) reached OSCC "
         f"{b['oscc_accuracy']:.3f}, PNR error {b['pnr_error_official_s']:.3f} s and SCOD AP50 "
-        f"{b['scod_ap50']:.3f} on its validation clips, and even there PNR and SCOD had not flattened: this demo's encoder is short of the plateau "
-        "by at least that much (its clips differ, so the numbers compare only roughly)."
+        f"{b['scod_ap50']:.3f} on its validation clips, and even there PNR and SCOD had not flattened: "
+        "this demo's encoder is short of the plateau by at least that much (its clips differ, so the numbers "
+        "compare only roughly)."
     )
     sigmas = ", ".join(f"{k} {v:.3f}" for k, v in summary["sigmas"].items())
     d.p(f"Uncertainty weights at the end (sigma): {sigmas}; training data: {summary['train_counts']}.")
