@@ -301,7 +301,7 @@ def test_table_so_far_reads_only_groups_every_encoder_finished(tmp_path):
         (d / "state.json").write_text(json.dumps({"done": True, "evals": evals}))
     (out / "runs" / "b" / "drawer-open-v3" / "left" / "seed1").mkdir(parents=True)  # started, not done
 
-    saved = dataclasses.asdict(cfg) | {"eval": EvalBudget(), "launcher": cfg.launcher}
+    saved = dataclasses.asdict(cfg) | {"eval": EvalBudget(), "launcher": cfg.launcher, "policy": cfg.policy}
     results = run_benchmark(BenchmarkConfig(**{**saved, "table_only": True}))
     assert results["missing"] == ["drawer-open-v3 left seed 1"]
     assert {(r["label"], r["seed"]) for r in results["runs"]} == {("a", 0), ("b", 0)}

@@ -1,6 +1,7 @@
-"""One BC run of the benchmark -- (encoder, task, view, training seed): `tfd_bc` trained with LeRobot's own
-pieces (`make_policy`, the policy's processors, `update_policy` on Accelerate), checkpointed before every
-evaluation, resumed exactly from its checkpoint."""
+"""One BC run of the benchmark -- (encoder, task, view, training seed): the benchmark's policy (`tfd_bc`,
+`tfd_act` or `tfd_diffusion`) trained with LeRobot's own pieces (`make_policy`, the policy's processors and
+optimiser and schedule presets, `update_policy` on Accelerate), checkpointed before every evaluation, resumed
+exactly from its checkpoint."""
 
 from __future__ import annotations
 
@@ -12,22 +13,24 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import draccus
 import numpy as np
 import torch
 from accelerate import Accelerator
-from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.datasets.factory import resolve_delta_timestamps
+from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.envs.factory import make_env_pre_post_processors
-from lerobot.policies.factory import make_policy
+from lerobot.policies.factory import get_policy_class, make_policy, make_pre_post_processors
 from lerobot.scripts.lerobot_train import update_policy
 from lerobot.utils.logging_utils import AverageMeter, MetricsTracker
 
-from lerobot_tfd.benchmark.config import Arm, BenchmarkConfig
+from lerobot_tfd.benchmark.config import OFFLINE_READOUT_POLICIES, Arm, BenchmarkConfig
 from lerobot_tfd.benchmark.evaluation import finish_evaluation
 from lerobot_tfd.benchmark.stages import demo_dataset, demo_root, embedded_dataset, fixed_weights
 from lerobot_tfd.benchmark.state import CHECKPOINT, RUN_STATE_FILE, BCRunState, finished_run
 from lerobot_tfd.encoders import available_backbones
 from lerobot_tfd.integrity import read_json
-from lerobot_tfd.policies.tfd_bc import TFDBCConfig, TFDBCPolicy, make_tfd_bc_pre_post_processors
 from lerobot_tfd.policies.tfd_bc.offline_eval import episode_action_errors, mean_action
 from lerobot_tfd.rundir import atomic_dir, clean_stale_in
 from lerobot_tfd.training_state import STATE_FILE, load_training_state, save_training_state
@@ -57,6 +60,7 @@ class Trainee:
     env_pre: Any
     env_post: Any
     state: BCRunState
+    scheduler: Any = None
 
 
 class InMemoryFrames:
@@ -90,19 +94,19 @@ def run_one(
     if finished is not None:
         return finished
     repo_id, root = demo_dataset(cfg, task, view)
-    if cfg.embed and fixed_weights(arm):
+    if cfg.trains_from_embeddings and fixed_weights(arm):
         repo_id, root = embedded_dataset(cfg, arm, repo_id, root)
     device = cfg.device or ("cuda" if torch.cuda.is_available() else "cpu")
     torch.manual_seed(seed)
     np.random.seed(seed)
-    dataset = LeRobotDataset(repo_id, root=root, delta_timestamps={"action": [0.0]})
+    dataset = LeRobotDataset(repo_id, root=root, delta_timestamps=delta_timestamps(cfg, arm, repo_id, root))
     run = build_or_resume(cfg, arm, dataset, env_cfg, device, run_dir / CHECKPOINT)
     if run.state.step:
         logger.info("resuming %s %s %s seed %d at step %d", arm.label, task, view, seed, run.state.step)
     frames = None if dataset.meta.camera_keys else InMemoryFrames(dataset)
     name = f"{arm.label} | {task} {view} seed {seed}"
     train_and_evaluate(cfg, run, dataset, frames, envs, seed, run_dir, name)
-    if cfg.heldout_demos and run.state.offline is None:
+    if cfg.heldout_demos and run.state.offline is None and cfg.policy.type in OFFLINE_READOUT_POLICIES:
         run.state.offline = heldout_action_errors(cfg, run, dataset, task, view)
         logger.info(
             "%s | held-out action MSE %.4g (mean action %.4g)",
@@ -128,36 +132,48 @@ def heldout_action_errors(cfg: BenchmarkConfig, run: Trainee, dataset: Any, task
     return episode_action_errors(run.policy, run.pre, run.post, held_out, mean_action(dataset))
 
 
+def new_policy_config(cfg: BenchmarkConfig, arm: Arm, device: str) -> PreTrainedConfig:
+    """The config of a new run's policy (`cfg.policy.type`) over `arm`'s encoder: the policy's own defaults
+    with `cfg.policy.options` (decoded by draccus, as the CLI would), `tfd_bc` at the benchmark's `lr`."""
+    size = cfg.image_size if arm.encoder in available_backbones() else None
+    extra = {"optimizer_lr": cfg.lr} if cfg.policy.type == "tfd_bc" else {}
+    fields = {"encoder": arm.encoder, "encoder_weights": arm.weights, "encoder_image_size": size}
+    fields |= {"device": device, "push_to_hub": False, **extra, **cfg.policy.options}
+    return draccus.decode(PreTrainedConfig.get_choice_class(cfg.policy.type), fields)
+
+
+def delta_timestamps(cfg: BenchmarkConfig, arm: Arm, repo_id: str, root: Path) -> dict[str, list]:
+    """What each training sample holds of its neighbours: the current action for `tfd_bc` (R3M's protocol),
+    else what the policy's config asks (ACT's action chunk; Diffusion's observation history and horizon)."""
+    if cfg.policy.type == "tfd_bc":
+        return {"action": [0.0]}
+    meta = LeRobotDatasetMetadata(repo_id, root=root)
+    return resolve_delta_timestamps(new_policy_config(cfg, arm, "cpu"), meta)
+
+
 def build_or_resume(
     cfg: BenchmarkConfig, arm: Arm, dataset: Any, env_cfg: Any, device: str, ckpt: Path
 ) -> Trainee:
     """A fresh `tfd_bc` policy and optimizer, or those of the checkpoint `ckpt` (weights, optimizer, every RNG
     and the run's state) when there is one."""
     if ckpt.exists():
-        policy = TFDBCPolicy.from_pretrained(str(ckpt), config=None)
+        policy = get_policy_class(cfg.policy.type).from_pretrained(str(ckpt), config=None)
         # the run's own checkpoint is where it resumes from, not what it was made from: a resumed run saves
         # the config an uninterrupted one saves
         policy.config.pretrained_path = None
         policy.to(device)
     else:
-        size = cfg.image_size if arm.encoder in available_backbones() else None
-        policy_cfg = TFDBCConfig(
-            encoder=arm.encoder,
-            encoder_weights=arm.weights,
-            encoder_image_size=size,
-            device=device,
-            push_to_hub=False,
-            optimizer_lr=cfg.lr,
-        )
-        policy = make_policy(policy_cfg, ds_meta=dataset.meta)
-    pre, post = make_tfd_bc_pre_post_processors(policy.config, dataset.meta.stats)
+        policy = make_policy(new_policy_config(cfg, arm, device), ds_meta=dataset.meta)
+    pre, post = make_pre_post_processors(policy.config, dataset_stats=dataset.meta.stats)
     env_pre, env_post = make_env_pre_post_processors(env_cfg, policy.config)
     optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
+    preset = policy.config.get_scheduler_preset()  # Diffusion's warm-up and cosine; none for tfd_bc, ACT
+    scheduler = preset.build(optimizer, cfg.steps) if preset is not None else None
     state = BCRunState()
     if ckpt.exists():
-        saved = load_training_state(ckpt, optimizer, what="benchmark checkpoint")
+        saved = load_training_state(ckpt, optimizer, scheduler, what="benchmark checkpoint")
         state = BCRunState.from_json(saved, ckpt / STATE_FILE)
-    return Trainee(policy, optimizer, pre, post, env_pre, env_post, state)
+    return Trainee(policy, optimizer, pre, post, env_pre, env_post, state, scheduler)
 
 
 def train_and_evaluate(
@@ -188,7 +204,13 @@ def train_and_evaluate(
         while step < stop:
             batch = run.pre(next(batches))
             tracker, _ = update_policy(
-                tracker, run.policy, batch, run.optimizer, 10.0, accelerator=accelerator
+                tracker,
+                run.policy,
+                batch,
+                run.optimizer,
+                10.0,
+                accelerator=accelerator,
+                lr_scheduler=run.scheduler,
             )
             step += 1
         run.state.step = step
@@ -247,4 +269,4 @@ def save_checkpoint(run: Trainee, ckpt: Path) -> None:
     """Weights, optimizer, every RNG and the run's state in `ckpt`, replaced as a whole (`atomic_dir`)."""
     with atomic_dir(ckpt, what="benchmark checkpoint") as tmp:
         run.policy.save_pretrained(tmp)
-        save_training_state(tmp, run.optimizer, run.state.to_json())
+        save_training_state(tmp, run.optimizer, run.state.to_json(), run.scheduler)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from lerobot_tfd.benchmark.launchers import LauncherConfig, SequentialLauncherConfig
 from lerobot_tfd.encoders import available_backbones, has_installed_weights
@@ -60,6 +61,35 @@ class EvalBudget:
         return (self.final_n_episodes or self.n_episodes) if step == last else self.n_episodes
 
 
+POLICY_TYPES = ("tfd_bc", "tfd_act", "tfd_diffusion")
+ENCODER_FIELDS = ("encoder", "encoder_weights", "encoder_image_size", "device", "push_to_hub", "type")
+# what the policies read of the held-out demonstrations: one frame -> the first action of a chunk (a
+# Diffusion Policy needs a history of observations, which single held-out frames do not give)
+OFFLINE_READOUT_POLICIES = ("tfd_bc", "tfd_act")
+
+
+@dataclass
+class BenchmarkPolicy:
+    """The policy every encoder is the backbone of (`--policy.type`): `tfd_bc` (R3M's protocol, the paper's),
+    `tfd_act` or `tfd_diffusion` (LeRobot's ACT and Diffusion Policy, with their own defaults: optimiser and
+    learning rates, chunk / horizon, schedule). `options` sets more of the policy's config fields, the same
+    for every encoder (e.g. `--policy.options='{"chunk_size": 20, "n_action_steps": 20}'`); the encoder
+    fields come from `encoders` / `encoder_weights` / `image_size`."""
+
+    type: str = "tfd_bc"
+    options: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.type not in POLICY_TYPES:
+            raise ValueError(f"`policy.type` must be one of {', '.join(POLICY_TYPES)}, got {self.type!r}")
+        taken = sorted(set(self.options) & set(ENCODER_FIELDS))
+        if taken:
+            raise ValueError(
+                f"`policy.options` sets {taken}: the encoder comes from --encoders, --encoder_weights and "
+                "--image_size, the same way for every arm"
+            )
+
+
 @dataclass
 class BenchmarkConfig:
     """`lerobot-tfd-benchmark` options.
@@ -76,7 +106,10 @@ class BenchmarkConfig:
         seeds: training seeds; the error bars are over them.
         steps, eval_every, eval: the protocol (20000, 1000, 50 episodes).
         demos: demonstrations per task and view (default 25 / 50 / 100 as R3M).
-        batch_size, lr: BC optimisation (R3M: 32, Adam 1e-3 -- tfd_bc's preset).
+        policy: `--policy.type=tfd_bc|tfd_act|tfd_diffusion`, the policy over every encoder (the rest of the
+            protocol as it is); `tfd_act` and `tfd_diffusion` train from the images (their backbone needs the
+            encoder's map, not one embedding) with their own optimiser presets.
+        batch_size, lr: BC optimisation (R3M: 32, Adam 1e-3 -- tfd_bc's preset; `lr` is tfd_bc's only).
         image_size: camera side of demos and evaluation; encoders named by backbone run at this size too.
         render: `fast` (no shadows) for demos and evaluation alike.
         minari_datasets: kitchen / adroit only -- task -> local Minari dataset id for the demonstrations.
@@ -102,6 +135,7 @@ class BenchmarkConfig:
 
     encoders: list[str] = field(default_factory=lambda: ["imagenet-efficientnet-lite0"])
     labels: list[str] | None = None
+    policy: BenchmarkPolicy = field(default_factory=BenchmarkPolicy)
     suite: str = "metaworld"
     tasks: list[str] | None = None
     views: list[str] | None = None
@@ -135,6 +169,11 @@ class BenchmarkConfig:
             raise ValueError(f"`heldout_demos` must be >= 0, got {self.heldout_demos}")
         if self.heldout_demos and self.suite != "metaworld":
             raise ValueError("`heldout_demos` are recorded for the metaworld suite only")
+        if self.heldout_demos == 1 and self.embed:
+            raise ValueError(
+                "`heldout_demos=1`: the state probe of the representation readouts holds whole episodes out, "
+                "so it needs at least 2 held-out episodes (or --embed=false, which has no readouts)"
+            )
         if self.threads_per_run is not None and self.threads_per_run < 1:
             raise ValueError(f"`threads_per_run` must be >= 1, got {self.threads_per_run}")
         parse_shard(self.shard)
@@ -198,6 +237,12 @@ class BenchmarkConfig:
                     "random encoder is what you want"
                 )
 
+    @property
+    def trains_from_embeddings(self) -> bool:
+        """Whether fixed-weight encoders train from precomputed embeddings (`embed`, and a policy that takes
+        one embedding per frame: `tfd_bc`)."""
+        return self.embed and self.policy.type == "tfd_bc"
+
     def arms(self) -> list[Arm]:
         """The encoders compared, in order, each with its label and weights (an entry of `encoder_weights`
         under its label, else under its name)."""
@@ -227,6 +272,7 @@ HELDOUT_SEED = (
 RESUME_KEYS = (
     "encoders",
     "labels",
+    "policy",
     "encoder_weights",
     "suite",
     "steps",

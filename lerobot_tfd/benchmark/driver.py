@@ -165,7 +165,7 @@ def table_so_far(cfg: BenchmarkConfig, out: Path) -> dict:
     config_file = out / CONFIG_FILE
     if not config_file.is_file():
         raise FileNotFoundError(f"{out}: no benchmark here (no {CONFIG_FILE})")
-    saved = read_json(config_file, "benchmark config")
+    saved = _saved_config(config_file)
     check_same_settings(saved, dataclasses.asdict(cfg), RESUME_KEYS, what=str(out))
     runs, missing, unreadable = [], [], {}
     for task in cfg.tasks:
@@ -216,8 +216,15 @@ def _check_resume(cfg: BenchmarkConfig, out: Path, current: dict) -> None:
             f"{out} exists; pass --resume=true to continue that benchmark, or another --output_dir"
         )
     config_file = out / CONFIG_FILE
-    saved = read_json(config_file, "benchmark config") if config_file.exists() else {}
+    saved = _saved_config(config_file) if config_file.exists() else {}
     check_same_settings(saved, current, RESUME_KEYS, what=str(out))
+
+
+def _saved_config(path: Path) -> dict:
+    """A benchmark's saved config; one written before `--policy.type` existed was of `tfd_bc`."""
+    saved = read_json(path, "benchmark config")
+    saved.setdefault("policy", {"type": "tfd_bc"})
+    return saved
 
 
 def run_record(cfg: BenchmarkConfig, arm: Arm, task: str, view: str, seed: int, state: BCRunState) -> dict:

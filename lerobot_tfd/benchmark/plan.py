@@ -93,7 +93,8 @@ def make_plan(cfg: BenchmarkConfig) -> Plan:
     embeds = ()
     if cfg.embed:
         fixed = [arm for arm in cfg.arms() if fixed_weights(arm)]
-        embeds = tuple(Stage(task, view, arm.label) for task, view in pairs for arm in fixed)
+        if cfg.trains_from_embeddings:
+            embeds = tuple(Stage(task, view, arm.label) for task, view in pairs for arm in fixed)
         if cfg.heldout_demos:  # the representation readouts (`readouts_table`) read these
             embeds += tuple(
                 Stage(task, view, arm.label, heldout=True) for task, view in pairs for arm in fixed

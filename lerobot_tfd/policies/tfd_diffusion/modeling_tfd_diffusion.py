@@ -17,6 +17,7 @@ from typing import Any
 
 import torch
 import torchvision
+from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionModel, DiffusionPolicy, SpatialSoftmax
 from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor, nn
@@ -65,7 +66,12 @@ class TFDDiffusionModel(DiffusionModel):
     is Diffusion's own)."""
 
     def __init__(self, config: TFDDiffusionConfig, encoder: TFDEncoder) -> None:
-        super().__init__(config)  # builds untrained torchvision encoders (no weights), replaced here
+        # Diffusion's own __init__ builds untrained torchvision encoders (no weights), replaced here, after a
+        # dry run of each on the image shape in training mode -- which BatchNorm refuses for a map of one cell
+        # (images under 64 px): it is built for a stand-in of the config with 64-px images and no crop (the
+        # encoders' output width, hence the U-Net, does not depend on the image size)
+        super().__init__(_stand_in(config))
+        self.config = config
         n = len(config.image_features)
 
         def rgb(i: int) -> TFDRgbEncoder:
@@ -76,6 +82,18 @@ class TFDDiffusionModel(DiffusionModel):
             self.rgb_encoder = nn.ModuleList([rgb(i) for i in range(n)])
         else:
             self.rgb_encoder = rgb(0)
+
+
+def _stand_in(config: TFDDiffusionConfig) -> TFDDiffusionConfig:
+    stand_in = copy.deepcopy(config)
+    stand_in.input_features = {
+        k: PolicyFeature(f.type, (3, 64, 64)) if f.type is FeatureType.VISUAL else f
+        for k, f in config.input_features.items()
+    }
+    stand_in.crop_shape = None
+    if getattr(stand_in, "resize_shape", None) is not None:  # LeRobot 0.7 only
+        stand_in.resize_shape = None
+    return stand_in
 
 
 class TFDDiffusionPolicy(HashCheckedSaving, DiffusionPolicy):
