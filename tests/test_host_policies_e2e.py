@@ -35,7 +35,8 @@ def run(cmd: list[str], cwd: Path, timeout: int = 900) -> subprocess.CompletedPr
     return out
 
 
-def test_record_train_resume_eval_tfd_act(tmp_path):
+def record(tmp_path: Path, repo_id: str) -> Path:
+    """Two drawer-open demonstrations at SIZE px, by `lerobot-tfd-record`; returns their root."""
     root = tmp_path / "demos"
     run(
         [
@@ -45,10 +46,15 @@ def test_record_train_resume_eval_tfd_act(tmp_path):
             f"--image_size={SIZE}",
             "--render=fast",
             f"--root={root}",
-            "--repo_id=local/drawer_act",
+            f"--repo_id={repo_id}",
         ],
         tmp_path,
     )
+    return root
+
+
+def test_record_train_resume_eval_tfd_act(tmp_path):
+    root = record(tmp_path, "local/drawer_act")
     # an encoder as lerobot-tfd-train leaves it: <output_dir>/encoder
     torch.manual_seed(0)
     TFDEncoder.from_backbone("r3m-resnet18", image_size=SIZE).save_pretrained(
@@ -145,19 +151,7 @@ def test_record_train_eval_tfd_diffusion_and_stock_act_alongside(tmp_path):
     """`tfd_diffusion` through `lerobot-train` and `lerobot-eval`; with the plugin installed, stock `act`
     still trains, saves and evaluates as before (its config is LeRobot's, its backbone a torchvision
     ResNet)."""
-    root = tmp_path / "demos"
-    run(
-        [
-            str(BIN / "lerobot-tfd-record"),
-            "--task=drawer-open-v3",
-            "--n_episodes=2",
-            f"--image_size={SIZE}",
-            "--render=fast",
-            f"--root={root}",
-            "--repo_id=local/drawer_diff",
-        ],
-        tmp_path,
-    )
+    root = record(tmp_path, "local/drawer_diff")
     data = [
         "--dataset.repo_id=local/drawer_diff",
         f"--dataset.root={root}",

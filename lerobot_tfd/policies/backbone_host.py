@@ -13,18 +13,22 @@ BatchNorm never trains, as in ACT's `FrozenBatchNorm2d` backbone: every BatchNor
 in eval mode and its affine parameters are frozen, whatever `train()` says. With `freeze` the whole encoder is
 fixed (R3M's protocol): no parameter of it reaches the optimiser.
 
-`check_host_config` refuses the host's own backbone options (`vision_backbone`, a torchvision weights name,
-dilation, GroupNorm, MEAN_STD images), naming `--policy.encoder`.
+`check_host_features` drops privileged simulator state from the inputs (unless asked) and requires an RGB
+camera; `check_host_config` refuses the host's own backbone options (`vision_backbone`, a torchvision weights
+name, dilation, GroupNorm, MEAN_STD images), naming `--policy.encoder`.
 """
 
 from __future__ import annotations
 
+import logging
 from typing import Any
 
-from lerobot.configs import NormalizationMode
+from lerobot.configs import FeatureType, NormalizationMode
 from torch import Tensor, nn
 
 from lerobot_tfd.encoders import TFDEncoder
+
+logger = logging.getLogger(__name__)
 
 
 class DenseMapBackbone(nn.Module):
@@ -90,3 +94,20 @@ def check_host_config(config: Any, parent: str, stock: dict[str, Any]) -> None:
         )
     if config.encoder_image_size is not None and config.encoder_image_size < 32:
         raise ValueError(f"`encoder_image_size` must be >= 32, got {config.encoder_image_size}")
+
+
+def check_host_features(config: Any) -> None:
+    """The inputs of a host policy: privileged simulator state (`observation.environment_state`) dropped
+    unless `use_env_state`, and at least one RGB camera (3, H, W)."""
+    if not config.use_env_state:
+        for key in [k for k, f in (config.input_features or {}).items() if f.type is FeatureType.ENV]:
+            del config.input_features[key]
+            logger.info("%s: `%s` (simulator state) is not a policy input; left out", config.type, key)
+    if not config.image_features:
+        raise ValueError(
+            f"{config.type} needs at least one camera (a VISUAL input feature such as `observation.image`); "
+            f"the inputs are {sorted(config.input_features or {})}"
+        )
+    for key, feature in config.image_features.items():
+        if len(feature.shape) != 3 or feature.shape[0] != 3:
+            raise ValueError(f"camera `{key}` has shape {tuple(feature.shape)}; the encoder takes (3, H, W)")

@@ -16,15 +16,12 @@ Privileged simulator state (`observation.environment_state`) is no input unless 
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass, field
 
-from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
+from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.policies.act.configuration_act import ACTConfig
 
-from lerobot_tfd.policies.backbone_host import check_host_config
-
-logger = logging.getLogger(__name__)
+from lerobot_tfd.policies.backbone_host import check_host_config, check_host_features
 
 # ACT's backbone options and the only values tfd_act accepts for them (the encoder replaces the backbone)
 ACT_BACKBONE_OPTIONS = {
@@ -79,18 +76,5 @@ class TFDACTConfig(ACTConfig):
         check_host_config(self, "ACT", ACT_BACKBONE_OPTIONS)
 
     def validate_features(self) -> None:
-        if not self.use_env_state:
-            for key in [k for k, f in (self.input_features or {}).items() if f.type is FeatureType.ENV]:
-                del self.input_features[key]
-                logger.info("tfd_act: `%s` (simulator state) is not a policy input; left out", key)
-        if not self.image_features:
-            raise ValueError(
-                "tfd_act needs at least one camera (a VISUAL input feature such as `observation.image`); the "
-                f"inputs are {sorted(self.input_features or {})}"
-            )
-        for key, feature in self.image_features.items():
-            if len(feature.shape) != 3 or feature.shape[0] != 3:
-                raise ValueError(
-                    f"camera `{key}` has shape {tuple(feature.shape)}; the encoder takes (3, H, W)"
-                )
+        check_host_features(self)
         super().validate_features()

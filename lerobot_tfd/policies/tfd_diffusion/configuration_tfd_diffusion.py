@@ -21,10 +21,10 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 
-from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
+from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 
-from lerobot_tfd.policies.backbone_host import check_host_config
+from lerobot_tfd.policies.backbone_host import check_host_config, check_host_features
 
 logger = logging.getLogger(__name__)
 
@@ -88,15 +88,7 @@ class TFDDiffusionConfig(DiffusionConfig):
         return self.optimizer_lr if self.optimizer_lr_backbone is None else self.optimizer_lr_backbone
 
     def validate_features(self) -> None:
-        if not self.use_env_state:
-            for key in [k for k, f in (self.input_features or {}).items() if f.type is FeatureType.ENV]:
-                del self.input_features[key]
-                logger.info("tfd_diffusion: `%s` (simulator state) is not a policy input; left out", key)
-        if not self.image_features:
-            raise ValueError(
-                "tfd_diffusion needs at least one camera (a VISUAL input feature such as "
-                f"`observation.image`); the inputs are {sorted(self.input_features or {})}"
-            )
+        check_host_features(self)
         super().validate_features()
 
     def check_crop_fits(self, encoder_side: int) -> None:
