@@ -154,8 +154,8 @@ def delta_timestamps(cfg: BenchmarkConfig, arm: Arm, repo_id: str, root: Path) -
 def build_or_resume(
     cfg: BenchmarkConfig, arm: Arm, dataset: Any, env_cfg: Any, device: str, ckpt: Path
 ) -> Trainee:
-    """A fresh policy (`cfg.policy.type`) and optimizer, or those of the checkpoint `ckpt` (weights, optimizer,
-    every RNG, the schedule and the run's state) when there is one."""
+    """A fresh policy (`cfg.policy.type`) and optimizer, or those of the checkpoint `ckpt` (weights,
+    optimizer, every RNG, the schedule and the run's state) when there is one."""
     if ckpt.exists():
         policy = get_policy_class(cfg.policy.type).from_pretrained(str(ckpt), config=None)
         # the run's own checkpoint is where it resumes from, not what it was made from: a resumed run saves
