@@ -8,7 +8,7 @@ bash scripts/setup.sh
 source scripts/lib.sh
 # The suite writes up to about SUITE_DISK_MB under pytest's basetemp at its peak (measured: README, "Tests");
 # say so before a test fails half-way with "No space left on device".
-SUITE_DISK_MB="${SUITE_DISK_MB:-8000}"
+SUITE_DISK_MB="${SUITE_DISK_MB:-4000}"  # 2.2 GB measured at the peak (2026-12-24), with room
 tmp="${TMPDIR:-/tmp}"
 if [ "$(free_mb "$tmp")" -lt "$SUITE_DISK_MB" ]; then
     echo "[test] error: only $(free_mb "$tmp") MB free under $tmp; the suite needs about $SUITE_DISK_MB MB" \
