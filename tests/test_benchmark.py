@@ -237,6 +237,22 @@ def test_table_statistics():
     assert ci95([5.0]) == (5.0, None)  # one seed: no interval, not a zero-width one
 
 
+def test_power_is_not_claimed_from_pairs_that_never_differ():
+    # every episode solved by both or by neither: the variance is unmeasured, not zero -- no sample size
+    same = [([1.0, 0.0, 1.0, 0.0], [1.0, 0.0, 1.0, 0.0])]
+    pw = report.power_for(same)
+    assert pw["measured"] is False and pw["episodes_per_seed_needed"] == {}
+    cfg = BenchmarkConfig(encoders=["a", "b"], tasks=["drawer-open-v3"], views=["left"], seeds=[0])
+    cell = {"diff": 0.0, "ci95": [0.0, 0.0], "sentence": "no difference", "seeds": 1}
+    cell["mcnemar"] = {"b_only": 0, "a_only": 0, "p_value": 1.0}
+    md = "\n".join(report._paired_lines(cfg, {"b": {"drawer-open-v3": cell, "all": cell, "power": pw}}))
+    assert "no paired episode differed" in md and "episodes per seed" not in md
+    # one discordant pair is enough to measure it, and then a sample size follows
+    pw = report.power_for([([1.0, 0.0, 1.0, 0.0], [1.0, 1.0, 1.0, 0.0])])
+    assert pw["measured"] is True and pw["episode"] == pytest.approx(0.25)
+    assert all(n is not None and n > 1 for n in pw["episodes_per_seed_needed"].values())
+
+
 def test_bad_benchmark_configs():
     with pytest.raises(ValueError, match=r"no demonstrations for kitchen task 'sdoor_open'"):
         BenchmarkConfig(suite="kitchen", tasks=["sdoor_open"])

@@ -143,15 +143,21 @@ def paired_comparisons(cfg: BenchmarkConfig, runs: list[dict]) -> dict:
 
 def power_for(paired_runs: list[tuple[list[float], list[float]]], delta: float = 0.03) -> dict:
     """Variance components of measured paired differences and the (seeds, episodes) that would resolve
-    `delta`."""
+    `delta`. Where no paired episode differed (every pair solved by both or by neither), the variance that
+    sets the sample size is not measured -- it is not zero -- so no sample size is given (an empty
+    `episodes_per_seed_needed`, `measured` false)."""
     comps = variance_components(paired_runs)
+    measured = comps["episode"] > 0 or comps["seed"] > 0
     least = fewest_seeds(delta, comps["seed"])
     seeds = sorted({*SEED_COUNTS, least, 2 * least})
     return {
         "delta": delta,
         **comps,
+        "measured": measured,
         "fewest_seeds": least,
-        "episodes_per_seed_needed": sample_size(delta, comps["episode"], comps["seed"], seeds=seeds),
+        "episodes_per_seed_needed": (
+            sample_size(delta, comps["episode"], comps["seed"], seeds=seeds) if measured else {}
+        ),
     }
 
 
@@ -186,6 +192,12 @@ def _paired_lines(cfg: BenchmarkConfig, paired: dict) -> list[str]:
         need = ", ".join(
             f"{s} seeds x {n if n is not None else 'no N'}" for s, n in pw["episodes_per_seed_needed"].items()
         )
+        if not pw.get("measured", True):
+            lines.append(
+                "  - power: no paired episode differed (each solved by both policies or by neither), so the "
+                "variance that sets a sample size is not measured here; no number of episodes follows from it"
+            )
+            continue
         between = (
             f"between seeds {pw['seed']:.4f} (measured over {pw['seeds_measured']} seeds)"
             if pw["seeds_measured"] > 1
