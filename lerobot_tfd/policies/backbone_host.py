@@ -21,6 +21,7 @@ name, dilation, GroupNorm, MEAN_STD images), naming `--policy.encoder`.
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from typing import Any
 
 from lerobot.configs import FeatureType, NormalizationMode
@@ -29,6 +30,25 @@ from torch import Tensor, nn
 from lerobot_tfd.encoders import TFDEncoder
 
 logger = logging.getLogger(__name__)
+
+
+@dataclass
+class HostEncoderFields:
+    """The fields a host policy's config adds to its parent's (`tfd_act`, `tfd_diffusion`), listed before the
+    parent in the bases so that they follow the parent's own fields: `class TFDACTConfig(HostEncoderFields,
+    ACTConfig)`. The policy fills the last five in; they are not meant to be set by hand."""
+
+    encoder: str = "imagenet-efficientnet-lite0"
+    encoder_weights: str | None = None
+    encoder_image_size: int | None = None
+    freeze_encoder: bool = False
+    use_env_state: bool = False
+
+    resolved_encoder: dict | None = None
+    train_suite: str | None = None
+    train_views: dict[str, str] | None = None
+    train_task: str | None = None
+    weights_sha256: str | None = None
 
 
 class DenseMapBackbone(nn.Module):

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.policies.act.configuration_act import ACTConfig
 
-from lerobot_tfd.policies.backbone_host import check_host_config, check_host_features
+from lerobot_tfd.policies.backbone_host import HostEncoderFields, check_host_config, check_host_features
 
 # ACT's backbone options and the only values tfd_act accepts for them (the encoder replaces the backbone)
 ACT_BACKBONE_OPTIONS = {
@@ -33,7 +33,7 @@ ACT_BACKBONE_OPTIONS = {
 
 @PreTrainedConfig.register_subclass("tfd_act")
 @dataclass
-class TFDACTConfig(ACTConfig):
+class TFDACTConfig(HostEncoderFields, ACTConfig):
     """ACT with a TFD encoder (see the module docstring).
 
     Args:
@@ -57,19 +57,6 @@ class TFDACTConfig(ACTConfig):
         }
     )
     pretrained_backbone_weights: str | None = None
-
-    encoder: str = "imagenet-efficientnet-lite0"
-    encoder_weights: str | None = None
-    encoder_image_size: int | None = None
-    freeze_encoder: bool = False
-    use_env_state: bool = False
-
-    # Filled in by the policy; not meant to be set by hand.
-    resolved_encoder: dict | None = None
-    train_suite: str | None = None
-    train_views: dict[str, str] | None = None
-    train_task: str | None = None
-    weights_sha256: str | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 
-from lerobot_tfd.policies.backbone_host import check_host_config, check_host_features
+from lerobot_tfd.policies.backbone_host import HostEncoderFields, check_host_config, check_host_features
 
 logger = logging.getLogger(__name__)
 
@@ -37,7 +37,7 @@ DIFFUSION_BACKBONE_OPTIONS = {
 
 @PreTrainedConfig.register_subclass("tfd_diffusion")
 @dataclass
-class TFDDiffusionConfig(DiffusionConfig):
+class TFDDiffusionConfig(HostEncoderFields, DiffusionConfig):
     """Diffusion Policy with a TFD encoder (see the module docstring).
 
     Args:
@@ -59,19 +59,7 @@ class TFDDiffusionConfig(DiffusionConfig):
     use_group_norm: bool = False
     crop_shape: tuple[int, int] | None = None
 
-    encoder: str = "imagenet-efficientnet-lite0"
-    encoder_weights: str | None = None
-    encoder_image_size: int | None = None
-    freeze_encoder: bool = False
     optimizer_lr_backbone: float | None = None
-    use_env_state: bool = False
-
-    # Filled in by the policy; not meant to be set by hand.
-    resolved_encoder: dict | None = None
-    train_suite: str | None = None
-    train_views: dict[str, str] | None = None
-    train_task: str | None = None
-    weights_sha256: str | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
