@@ -180,13 +180,20 @@ def test_sequential_grid_reruns_no_cell_and_writes_the_same_tables(root, referen
 
 def test_readouts_pair_the_same_frames_and_an_encoder_against_itself_is_cka_1(root, reference):
     """Three arms, two of them the same saved encoder: the same embeddings (one shared stage), so their probe
-    difference is 0 and their CKA 1 exactly; another encoder's CKA is below 1. Training demonstrations (no
-    simulator state) are refused, naming the key."""
+    difference is 0 and their CKA 1 exactly; another encoder (of another embedding size) has a CKA below 1,
+    and the table says the sizes differ. Training demonstrations (no simulator state) are refused, naming
+    the key."""
     from lerobot_tfd.benchmark.plan import make_plan, run_stage
-    from lerobot_tfd.benchmark.readouts_table import ReadoutInputError, heldout_embeddings, readout_summary
+    from lerobot_tfd.benchmark.readouts_table import (
+        ReadoutInputError,
+        heldout_embeddings,
+        readout_lines,
+        readout_summary,
+    )
 
     torch.manual_seed(11)
-    TFDEncoder.from_backbone("r3m-resnet18", image_size=32).save_pretrained(root / "other" / "encoder")
+    other = TFDEncoder.from_backbone("imagenet-efficientnet-lite0", image_size=32)  # 1280-d, the wheel's
+    other.save_pretrained(root / "other" / "encoder")
     saved = str(root / "tfd_run")
     arms = {"encoders": [saved, saved, str(root / "other")], "labels": ["a", "a2", "b"]}
     cfg = grid(root, "readouts", encoder_weights={}, **arms)
@@ -202,6 +209,10 @@ def test_readouts_pair_the_same_frames_and_an_encoder_against_itself_is_cka_1(ro
     lo, hi = rows["b"]["cka_to_first"]["ci95"]
     assert lo <= rows["b"]["cka_to_first"]["value"] <= hi
     assert summary["encoders"]["a2"]["difference_to_first"]["value"] == 0.0
+    dims = {label: enc["embedding_dims"] for label, enc in summary["encoders"].items()}
+    assert dims["a"] == dims["a2"] != dims["b"] == 1280
+    note = "\n".join(readout_lines(cfg, summary))
+    assert f"Embedding sizes differ (a {dims['a']}, a2 {dims['a2']}, b 1280)" in note
     train_embedded = next(p for p in (root / "data").iterdir() if "_2demos_" in p.name and "_emb_" in p.name)
     with pytest.raises(ReadoutInputError, match="observation.environment_state"):
         heldout_embeddings(train_embedded)

@@ -53,6 +53,24 @@ def record(tmp_path: Path, repo_id: str) -> Path:
     return root
 
 
+def evaluate(ckpt: Path, env: list[str], eval_dir: Path, cwd: Path) -> dict:
+    """One episode of `lerobot-eval` of the saved policy `ckpt` on `env`; its overall results."""
+    run(
+        [
+            str(BIN / "lerobot-eval"),
+            f"--policy.path={ckpt}",
+            "--policy.device=cpu",
+            *env,
+            "--eval.n_episodes=1",
+            "--eval.batch_size=1",
+            "--eval.use_async_envs=false",
+            f"--output_dir={eval_dir}",
+        ],
+        cwd,
+    )
+    return json.loads((eval_dir / "eval_info.json").read_text())["overall"]
+
+
 def test_record_train_resume_eval_tfd_act(tmp_path):
     root = record(tmp_path, "local/drawer_act")
     # an encoder as lerobot-tfd-train leaves it: <output_dir>/encoder
@@ -129,22 +147,8 @@ def test_record_train_resume_eval_tfd_act(tmp_path):
             *(["--eval.max_episode_steps=30"] if LEROBOT_07 else []),
         ],
     ):
-        eval_dir = tmp_path / f"eval_{env[0].split('=')[1]}"
-        run(
-            [
-                str(BIN / "lerobot-eval"),
-                f"--policy.path={ckpt}",
-                "--policy.device=cpu",
-                *env,
-                "--eval.n_episodes=1",
-                "--eval.batch_size=1",
-                "--eval.use_async_envs=false",
-                f"--output_dir={eval_dir}",
-            ],
-            tmp_path,
-        )
-        info = json.loads((eval_dir / "eval_info.json").read_text())
-        assert info["overall"]["n_episodes"] == 1 and 0.0 <= info["overall"]["pc_success"] <= 100.0
+        overall = evaluate(ckpt, env, tmp_path / f"eval_{env[0].split('=')[1]}", tmp_path)
+        assert overall["n_episodes"] == 1 and 0.0 <= overall["pc_success"] <= 100.0
 
 
 def test_record_train_eval_tfd_diffusion_and_stock_act_alongside(tmp_path):
@@ -204,22 +208,10 @@ def test_record_train_eval_tfd_diffusion_and_stock_act_alongside(tmp_path):
             )
         else:
             assert config["resolved_encoder"]["backbone"] == "r3m-resnet18"
-        eval_dir = tmp_path / f"eval_{name}"
-        run(
-            [
-                str(BIN / "lerobot-eval"),
-                f"--policy.path={ckpt}",
-                "--policy.device=cpu",
-                "--env.type=tfd_metaworld",
-                "--env.task=drawer-open-v3",
-                f"--env.image_size={SIZE}",
-                "--env.episode_length=12",
-                "--eval.n_episodes=1",
-                "--eval.batch_size=1",
-                "--eval.use_async_envs=false",
-                f"--output_dir={eval_dir}",
-            ],
-            tmp_path,
-        )
-        info = json.loads((eval_dir / "eval_info.json").read_text())
-        assert info["overall"]["n_episodes"] == 1, name
+        env = [
+            "--env.type=tfd_metaworld",
+            "--env.task=drawer-open-v3",
+            f"--env.image_size={SIZE}",
+            "--env.episode_length=12",
+        ]
+        assert evaluate(ckpt, env, tmp_path / f"eval_{name}", tmp_path)["n_episodes"] == 1, name
