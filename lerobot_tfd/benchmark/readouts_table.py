@@ -109,6 +109,7 @@ def readout_summary(cfg: BenchmarkConfig) -> dict:
     for arm in arms:
         rows = [per_tv[tv][arm.label] for tv in per_tv]
         summary = {"state_probe_r2": float(np.mean([r["state_probe_r2"] for r in rows]))}
+        summary["embedding_dims"] = rows[0]["embedding_dims"]
         if arm.label != base:
             value, ci = _pooled_difference(parts[arm.label], parts[base])
             summary["difference_to_first"] = {"value": value, "ci95": ci, "against": base}
@@ -178,6 +179,14 @@ def readout_lines(cfg: BenchmarkConfig, summary: dict) -> list[str]:
         mean_diff = interval(diff["value"], diff["ci95"], "+") if diff else "-"
         cka = f"{enc['cka_to_first']:.3f}" if "cka_to_first" in enc else "1 (itself)"
         lines.append(f"| **{label}** | mean | {enc['state_probe_r2']:.3f} | {mean_diff} | {cka} |")
+    dims = {label: enc.get("embedding_dims") for label, enc in summary["encoders"].items()}
+    if len(set(dims.values())) > 1:
+        sizes = ", ".join(f"{label} {d}" for label, d in dims.items())
+        lines.append(
+            f"\n_Embedding sizes differ ({sizes}): each probe is fitted on its encoder's own embedding and "
+            "CKA compares the frames' similarity structure, so both are defined across sizes; the probes' "
+            "capacity differs with the size._"
+        )
     for label, why in summary.get("skipped", {}).items():
         lines.append(f"\n_{label}: no readout ({why})._")
     return lines
