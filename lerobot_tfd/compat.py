@@ -89,6 +89,12 @@ def config_dtype(config: Any) -> Any:
     return config.dtype if LEROBOT_07 else None
 
 
+def diffusion_resize_shape(config: Any) -> tuple[int, int] | None:
+    """The side LeRobot 0.7's Diffusion Policy resizes images to before its crop (`resize_shape`; None: no
+    resize); always None on LeRobot 0.6, whose `DiffusionConfig` has no such field."""
+    return config.resize_shape if LEROBOT_07 else None
+
+
 def lerobot_model_card(policy: Any, *args: Any, **kwargs: Any) -> Any:
     """LeRobot's model card of `policy` (a `huggingface_hub.ModelCard`), for the arguments LeRobot 0.6 passes
     to `PreTrainedPolicy.generate_model_card` (`dataset_repo_id, model_type, license, tags, cfg,

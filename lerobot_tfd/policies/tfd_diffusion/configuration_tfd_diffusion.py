@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 
+from lerobot_tfd.compat import diffusion_resize_shape
 from lerobot_tfd.policies.backbone_host import HostEncoderFields, check_host_config, check_host_features
 
 logger = logging.getLogger(__name__)
@@ -83,7 +84,7 @@ class TFDDiffusionConfig(HostEncoderFields, DiffusionConfig):
         """Refuse images that reach the encoder smaller than its input side (it would upsample them), naming
         the camera and both sizes."""
         for key, feature in self.image_features.items():
-            seen = self.crop_shape or getattr(self, "resize_shape", None) or tuple(feature.shape[1:])
+            seen = self.crop_shape or diffusion_resize_shape(self) or tuple(feature.shape[1:])
             if min(seen) < encoder_side:
                 what = "crop_shape" if self.crop_shape else "image"
                 raise ValueError(

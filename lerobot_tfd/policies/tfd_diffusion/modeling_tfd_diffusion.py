@@ -22,6 +22,7 @@ from lerobot.policies.diffusion.modeling_diffusion import DiffusionModel, Diffus
 from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor, nn
 
+from lerobot_tfd.compat import diffusion_resize_shape
 from lerobot_tfd.encoders import TFDEncoder
 from lerobot_tfd.policies.backbone_host import DenseMapBackbone
 from lerobot_tfd.policies.card import encoder_card_section, model_card
@@ -36,7 +37,7 @@ class TFDRgbEncoder(nn.Module):
 
     def __init__(self, config: TFDDiffusionConfig, backbone: DenseMapBackbone) -> None:
         super().__init__()
-        resize = getattr(config, "resize_shape", None)  # LeRobot 0.7 only
+        resize = diffusion_resize_shape(config)
         self.resize = torchvision.transforms.Resize(resize) if resize is not None else None
         self.do_crop = config.crop_shape is not None
         if self.do_crop:
@@ -91,7 +92,7 @@ def _stand_in(config: TFDDiffusionConfig) -> TFDDiffusionConfig:
         for k, f in config.input_features.items()
     }
     stand_in.crop_shape = None
-    if getattr(stand_in, "resize_shape", None) is not None:  # LeRobot 0.7 only
+    if diffusion_resize_shape(stand_in) is not None:
         stand_in.resize_shape = None
     return stand_in
 
