@@ -123,3 +123,26 @@ seed_torch_from() {
     linked=$("$1/bin/python" scripts/seed_venv.py "$src" "$dst") || return 0
     log "hard-linked from $1 (no second copy on disk): $linked"
 }
+
+# launcher_flags OUT: the `lerobot-tfd-benchmark` flags of the launcher the environment names, into the array
+# LAUNCH (LAUNCHER=sequential | local (WORKERS) | slurm (PARTITION, CPUS_PER_TASK, MEM_GB, GPUS_PER_TASK,
+# TIMEOUT_MIN, MAX_PARALLEL, CELLS_PER_JOB, SLURM_SETUP, WAIT; logs under OUT/slurm); THREADS_PER_RUN).
+launcher_flags() {
+    local out="$1"
+    LAUNCHER="${LAUNCHER:-sequential}"
+    LAUNCH=(--launcher.type="$LAUNCHER")
+    case "$LAUNCHER" in
+      sequential) ;;
+      local) LAUNCH+=(--launcher.workers="${WORKERS:-2}") ;;
+      slurm)
+        LAUNCH+=(--launcher.cpus_per_task="${CPUS_PER_TASK:-2}" --launcher.mem_gb="${MEM_GB:-8}"
+          --launcher.gpus_per_task="${GPUS_PER_TASK:-0}" --launcher.timeout_min="${TIMEOUT_MIN:-120}"
+          --launcher.max_parallel="${MAX_PARALLEL:-16}" --launcher.cells_per_job="${CELLS_PER_JOB:-1}"
+          --launcher.setup="${SLURM_SETUP:-[]}" --launcher.wait="${WAIT:-true}"
+          --launcher.logs_dir="$out/slurm")
+        [[ -n "${PARTITION:-}" ]] && LAUNCH+=(--launcher.partition="$PARTITION") ;;
+      *) echo "${LOG_TAG:-launcher}: LAUNCHER must be sequential, local or slurm, got '$LAUNCHER'" >&2; return 2 ;;
+    esac
+    [[ -n "${THREADS_PER_RUN:-}" ]] && LAUNCH+=(--threads_per_run="$THREADS_PER_RUN")
+    return 0
+}

@@ -30,6 +30,7 @@
 set -euo pipefail
 HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 BIN="${BIN:-$HERE/.venv/bin}"
+source "$HERE/scripts/lib.sh"
 OUT="${OUT:-$HERE/outputs/paper_claim}"
 # hammer first: the ImageNet base alone is near the ceiling on the other two (drawer-open 96 % of 50 episodes
 # at step 5000, button-press-topdown 100 % of 10 at step 2500; seed 0), where no gain can show.
@@ -88,21 +89,8 @@ done
 [[ "${STOP_AFTER:-}" == encoders ]] && exit 0
 
 # 3. the comparison, on the chosen launcher
-LAUNCHER="${LAUNCHER:-sequential}"
-LAUNCH=(--launcher.type="$LAUNCHER")
-case "$LAUNCHER" in
-  sequential) ;;
-  local) LAUNCH+=(--launcher.workers="${WORKERS:-2}") ;;
-  slurm)
-    LAUNCH+=(--launcher.cpus_per_task="${CPUS_PER_TASK:-2}" --launcher.mem_gb="${MEM_GB:-8}"
-      --launcher.gpus_per_task="${GPUS_PER_TASK:-0}" --launcher.timeout_min="${TIMEOUT_MIN:-120}"
-      --launcher.max_parallel="${MAX_PARALLEL:-16}" --launcher.cells_per_job="${CELLS_PER_JOB:-1}"
-      --launcher.setup="${SLURM_SETUP:-[]}" --launcher.wait="${WAIT:-true}"
-      --launcher.logs_dir="$OUT/bench/slurm")
-    [[ -n "${PARTITION:-}" ]] && LAUNCH+=(--launcher.partition="$PARTITION") ;;
-  *) echo "paper_claim.sh: LAUNCHER must be sequential, local or slurm, got '$LAUNCHER'" >&2; exit 2 ;;
-esac
-[[ -n "${THREADS_PER_RUN:-}" ]] && LAUNCH+=(--threads_per_run="$THREADS_PER_RUN")
+LOG_TAG=paper_claim.sh
+launcher_flags "$OUT/bench" || exit 2
 RESUME=false; [[ -f "$OUT/bench/benchmark_config.json" ]] && RESUME=true
 "$BIN/lerobot-tfd-benchmark" --table_only="$TABLE_ONLY" \
   --encoders="[\"$BASE\", \"$OUT/tfd_all/encoder\", \"$OUT/tfd_time/encoder\"]" \

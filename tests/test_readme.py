@@ -125,6 +125,9 @@ def test_readme_has_the_two_setup_commands_first():
         assert os.access(REPO_ROOT / script, os.X_OK), script
 
 
+KNOB_SCRIPTS = ("paper_claim.sh", "act_comparison.sh")  # set up through environment variables
+
+
 def test_every_readme_command_is_known_and_its_flags_parse():
     scripts = {ep.name for ep in importlib.metadata.entry_points(group="console_scripts")}
     checked, programs = 0, set()
@@ -134,10 +137,10 @@ def test_every_readme_command_is_known_and_its_flags_parse():
             key, _, value = tokens.pop(0).partition("=")
             env[key] = value
         program = Path(tokens[0]).name
-        if env and program != "paper_claim.sh":
+        if env and program not in KNOB_SCRIPTS:
             assert program.startswith("lerobot") or program.endswith(".sh"), tokens
-        if program == "paper_claim.sh":  # its knobs are environment variables, each named in its header
-            text = (REPO_ROOT / "scripts" / "paper_claim.sh").read_text()
+        if program in KNOB_SCRIPTS:  # their knobs are environment variables, each named in the script
+            text = (REPO_ROOT / "scripts" / program).read_text()
             assert all(re.search(rf"\b{k}\b", text) for k in env), (env, tokens)
             programs.add(program)
             continue
