@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -58,9 +59,11 @@ def _weights(run_dir: Path) -> dict:
     return load_file(str(run_dir / "checkpoint" / "model.safetensors"))
 
 
-def test_runner_writes_table_curves_and_json_and_resumes_exactly(tmp_path, monkeypatch):
+def test_runner_writes_table_curves_and_json_and_resumes_exactly(tmp_path, monkeypatch, caplog):
     real_eval = evaluation.eval_policy_all
     calls = {"n": 0, "kill_at": 5, "seeds": []}
+    monkeypatch.setattr(bc_run, "PROGRESS_S", 0.0)  # every training step says how far its stretch is
+    caplog.set_level("INFO", logger="lerobot_tfd.benchmark")
 
     def interrupted(*args, **kwargs):
         calls["n"] += 1
@@ -76,6 +79,10 @@ def test_runner_writes_table_curves_and_json_and_resumes_exactly(tmp_path, monke
         run_benchmark(tiny(tmp_path, **cfg))
     first_run = tmp_path / "bench" / "runs" / "base" / "drawer-open-v3" / "top" / "seed0"
     assert json.loads((first_run / "state.json").read_text())["done"]
+    progress = re.findall(
+        r"base \| drawer-open-v3 top seed 0 \| step (\d) of 4: loss [\d.e+-]+, [\d.]+ steps/s", caplog.text
+    )
+    assert progress == ["1", "3"]  # within each stretch between evaluations (steps 0-2, 2-4), not at its end
     monkeypatch.setattr(evaluation, "eval_policy_all", real_eval)
     with pytest.raises(FileExistsError, match="--resume=true"):
         run_benchmark(tiny(tmp_path, **cfg))

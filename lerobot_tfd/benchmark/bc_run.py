@@ -36,6 +36,7 @@ from lerobot_tfd.rundir import atomic_dir, clean_stale_in
 from lerobot_tfd.training_state import STATE_FILE, load_training_state, save_training_state
 
 logger = logging.getLogger("lerobot_tfd.benchmark")
+PROGRESS_S = 60.0  # a training stretch logs its step, loss and speed at most this often
 
 
 def train_tracker(batch_size: int, dataset: Any) -> MetricsTracker:
@@ -201,6 +202,7 @@ def train_and_evaluate(
         tracker = train_tracker(cfg.batch_size, dataset)
         batches = _batches(cfg, dataset, frames, torch.Generator().manual_seed(seed * 1_000_003 + step))
         stop = min(cfg.steps, (step // cfg.eval_every + 1) * cfg.eval_every)
+        said, said_step = t0, step
         while step < stop:
             batch = run.pre(next(batches))
             tracker, _ = update_policy(
@@ -213,6 +215,12 @@ def train_and_evaluate(
                 lr_scheduler=run.scheduler,
             )
             step += 1
+            now = time.perf_counter()
+            if now - said >= PROGRESS_S and step < stop:  # a long stretch says how far it is
+                rate = (step - said_step) / (now - said)
+                loss = tracker.loss.avg
+                logger.info("%s | step %d of %d: loss %.4g, %.2f steps/s", name, step, cfg.steps, loss, rate)
+                said, said_step = now, step
         run.state.step = step
         run.state.train_s += time.perf_counter() - t0
         run.state.pending_eval = {"step": step, "train_loss": float(tracker.loss.avg)}
