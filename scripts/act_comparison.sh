@@ -19,8 +19,9 @@
 # Every backbone trains at ACT's `optimizer_lr_backbone` (1e-5) with its BatchNorm frozen, as in ACT.
 # Knobs (environment): OUT, TFD_ENCODER, R18_WEIGHTS, TASKS (JSON list), VIEW, SEEDS (JSON list), IMAGE_SIZE,
 # STEPS, BATCH, LR (ACT's transformer; its preset 1e-5 is for 100k steps), CHUNK (chunk_size = n_action_steps),
-# EPISODES (paired episodes per run), EVAL_BATCH, DEVICE, and the launcher's (LAUNCHER, WORKERS, THREADS_PER_RUN,
-# the SLURM ones of paper_claim.sh); TABLE_ONLY=true writes bench/results_so_far.md and trains nothing.
+# EPISODES (paired episodes per run), EVAL_BATCH, HELDOUT_DEMOS (the readouts without rollouts), DEVICE, and
+# the launcher's (LAUNCHER, WORKERS, THREADS_PER_RUN, the SLURM ones of paper_claim.sh); TABLE_ONLY=true writes
+# bench/results_so_far.md and trains nothing.
 set -euo pipefail
 HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 BIN="${BIN:-$HERE/.venv/bin}"
@@ -39,6 +40,7 @@ LR="${LR:-1e-4}"
 CHUNK="${CHUNK:-20}"
 EPISODES="${EPISODES:-40}"
 EVAL_BATCH="${EVAL_BATCH:-10}"
+HELDOUT_DEMOS="${HELDOUT_DEMOS:-5}"  # held-out expert episodes: offline action error, state probe and CKA
 DEVICE="${DEVICE:-cpu}"
 TABLE_ONLY="${TABLE_ONLY:-false}"
 export MUJOCO_GL="${MUJOCO_GL:-osmesa}" HF_HUB_OFFLINE=1
@@ -63,4 +65,5 @@ RESUME=false; [[ -f "$OUT/bench/benchmark_config.json" ]] && RESUME=true
   --suite=metaworld --tasks="$TASKS" --views="[\"$VIEW\"]" --seeds="$SEEDS" --image_size="$IMAGE_SIZE" \
   --steps="$STEPS" --eval_every="$STEPS" --batch_size="$BATCH" --eval.n_episodes="$EPISODES" \
   --eval.final_n_episodes="$EPISODES" --eval.batch_size="$EVAL_BATCH" --device="$DEVICE" \
+  --heldout_demos="$HELDOUT_DEMOS" \
   --data_dir="$OUT/demos" --output_dir="$OUT/bench" --resume="$RESUME" "${LAUNCH[@]}"
