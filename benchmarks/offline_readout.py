@@ -30,7 +30,7 @@ from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
 from lerobot_tfd.benchmark import BenchmarkConfig, build_table
 from lerobot_tfd.benchmark.cell import run_dir_of
-from lerobot_tfd.benchmark.offline_table import offline_lines, offline_summary
+from lerobot_tfd.benchmark.offline_table import offline_summary
 from lerobot_tfd.benchmark.plan import make_plan, run_stage
 from lerobot_tfd.benchmark.readouts_table import readout_lines, readout_summary
 from lerobot_tfd.benchmark.stages import demo_dataset, demo_root
@@ -86,10 +86,10 @@ def main() -> None:
         print(
             f"offline action error: {run['label']} {run['task']} {run['view']} seed {run['seed']}", flush=True
         )
-    table, paired, markdown = build_table(cfg, runs)
+    table, paired, markdown = build_table(cfg, runs)  # with the offline table: the runs now have one
     offline = offline_summary(cfg, runs)
     readouts = readout_summary(cfg)
-    markdown += "\n".join(offline_lines(cfg, offline) + readout_lines(cfg, readouts)) + "\n"
+    markdown += "\n".join(readout_lines(cfg, readouts)) + "\n"
     base = cfg.labels[0]
     atomic_write_text(args.output_dir / f"readouts_{base}.md", markdown)
     record = {"base": base, "heldout_demos": cfg.heldout_demos, "paired": paired, "offline": offline}
