@@ -29,12 +29,12 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
 from lerobot_tfd.benchmark import BenchmarkConfig, build_table
+from lerobot_tfd.benchmark.bc_run import heldout_action_errors
 from lerobot_tfd.benchmark.cell import run_dir_of
 from lerobot_tfd.benchmark.offline_table import offline_summary
 from lerobot_tfd.benchmark.plan import make_plan, run_stage
 from lerobot_tfd.benchmark.readouts_table import readout_lines, readout_summary
-from lerobot_tfd.benchmark.stages import demo_dataset, demo_root
-from lerobot_tfd.policies.tfd_bc.offline_eval import episode_action_errors, mean_action
+from lerobot_tfd.benchmark.stages import demo_dataset
 from lerobot_tfd.rundir import atomic_write_json, atomic_write_text
 
 
@@ -57,10 +57,8 @@ def action_errors(cfg: BenchmarkConfig, run: dict) -> dict:
     repo_id, root = demo_dataset(cfg, run["task"], run["view"])
     training = LeRobotDataset(repo_id, root=root)
     pre, post = make_pre_post_processors(policy.config, dataset_stats=training.meta.stats)
-    held_repo, held_root, _ = demo_root(cfg, run["task"], run["view"], heldout=True)
-    held_out = LeRobotDataset(held_repo, root=held_root)
     with torch.no_grad():
-        return episode_action_errors(policy, pre, post, held_out, mean_action(training))
+        return heldout_action_errors(cfg, policy, pre, post, training, run["task"], run["view"])
 
 
 def main() -> None:

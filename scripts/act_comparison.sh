@@ -9,8 +9,9 @@
 #
 # The arms (`lerobot-tfd-benchmark --policy.type=tfd_act`, R3M's protocol otherwise: 25 demonstrations per
 # task, every policy evaluated on the same env seeds, paired differences against the first arm):
-#   act_r18_random (act_r18 with R18_WEIGHTS) -- ACT's own backbone: `r3m-resnet18` is torchvision's ResNet-18 (tests/policies/test_tfd_act.py
-#                   shows tfd_act over it gives stock ACT's actions and loss to 1e-5). Stock ACT starts it from
+#   act_r18_random (act_r18 with R18_WEIGHTS) -- ACT's own backbone: `r3m-resnet18` is torchvision's ResNet-18
+#                   (tests/policies/test_tfd_act.py shows tfd_act over it gives stock ACT's actions and loss to
+#                   1e-5). Stock ACT starts it from
 #                   torchvision's ImageNet weights, which cannot be fetched without the network: R18_WEIGHTS
 #                   names them (an original checkpoint file), `random` (the default) starts it untrained.
 #   lite0        -- `imagenet-efficientnet-lite0`, its ImageNet weights installed with the package;

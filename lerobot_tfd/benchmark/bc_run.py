@@ -108,7 +108,7 @@ def run_one(
     name = f"{arm.label} | {task} {view} seed {seed}"
     train_and_evaluate(cfg, run, dataset, frames, envs, seed, run_dir, name)
     if cfg.heldout_demos and run.state.offline is None and cfg.policy.type in OFFLINE_READOUT_POLICIES:
-        run.state.offline = heldout_action_errors(cfg, run, dataset, task, view)
+        run.state.offline = heldout_action_errors(cfg, run.policy, run.pre, run.post, dataset, task, view)
         logger.info(
             "%s | held-out action MSE %.4g (mean action %.4g)",
             name,
@@ -125,12 +125,15 @@ def run_one(
     return state
 
 
-def heldout_action_errors(cfg: BenchmarkConfig, run: Trainee, dataset: Any, task: str, view: str) -> dict:
-    """The trained policy's per-episode action error on the held-out demonstrations of (task, view), beside
-    the mean action of its own training demonstrations (`offline_eval.episode_action_errors`)."""
+def heldout_action_errors(
+    cfg: BenchmarkConfig, policy: Any, pre: Any, post: Any, dataset: Any, task: str, view: str
+) -> dict:
+    """A trained policy's per-episode action error (through its processors `pre` / `post`) on the held-out
+    demonstrations of (task, view), beside the mean action of its own training demonstrations `dataset`
+    (`offline_eval.episode_action_errors`)."""
     repo_id, root, _ = demo_root(cfg, task, view, heldout=True)
     held_out = LeRobotDataset(repo_id, root=root)
-    return episode_action_errors(run.policy, run.pre, run.post, held_out, mean_action(dataset))
+    return episode_action_errors(policy, pre, post, held_out, mean_action(dataset))
 
 
 def new_policy_config(cfg: BenchmarkConfig, arm: Arm, device: str) -> PreTrainedConfig:

@@ -189,15 +189,15 @@ def _paired_lines(cfg: BenchmarkConfig, paired: dict) -> list[str]:
             f"- {c['sentence']} ({c['seeds']} training seed(s); McNemar on the pooled pairs: {mc['b_only']} "
             f"episodes only {label} solved, {mc['a_only']} only {base}, p = {mc['p_value']:.3g})"
         )
-        need = ", ".join(
-            f"{s} seeds x {n if n is not None else 'no N'}" for s, n in pw["episodes_per_seed_needed"].items()
-        )
         if not pw.get("measured", True):
             lines.append(
                 "  - power: no paired episode differed (each solved by both policies or by neither), so the "
                 "variance that sets a sample size is not measured here; no number of episodes follows from it"
             )
             continue
+        need = ", ".join(
+            f"{s} seeds x {n if n is not None else 'no N'}" for s, n in pw["episodes_per_seed_needed"].items()
+        )
         between = (
             f"between seeds {pw['seed']:.4f} (measured over {pw['seeds_measured']} seeds)"
             if pw["seeds_measured"] > 1
