@@ -46,7 +46,8 @@ class EvalFHOConfig:
     source: frames from `video`, `jpeg` or `auto`.
     batch_size, num_workers: DataLoader settings; max_batches: cap (default: the whole split).
     output: where to write the metrics JSON (default `<run>/eval_<split>.json`).
-    baselines: also score the trivial baselines, fitted on the run's training split (its annotations).
+    baselines: also score the trivial baselines, fitted on the run's training split (its annotations, under
+        the run's `data.root` also where `data_root` points at other clips).
     frozen_base_run: a run of the same decoder on the frozen base encoder (`--freeze_encoder=true`), scored
         on the same clips: what the decoder learns without the encoder learning.
     resamples, scod_resamples: bootstrap draws for the intervals (0: no intervals).
@@ -92,9 +93,9 @@ def evaluate(cfg: EvalFHOConfig) -> dict:
     decoder = model.config
     data_root = cfg.data_root or saved["data"]["root"]
 
-    def split_of(split: str) -> FHODataset:
+    def split_of(split: str, root: str = data_root) -> FHODataset:
         return FHODataset(
-            data_root,
+            root,
             split,
             num_frames=decoder.num_frames,
             image_size=model.encoder.image_size,
@@ -107,7 +108,9 @@ def evaluate(cfg: EvalFHOConfig) -> dict:
 
     dataset = split_of(cfg.split)
     frozen = _frozen_base(cfg, decoder, saved) if cfg.frozen_base_run else None
-    baselines = FHOBaselines.fit(split_of(saved["data"]["train_split"])) if cfg.baselines else None
+    # fitted on the clips the run trained on, wherever the evaluated split lives (`--data_root`: another set)
+    train_split = saved["data"]["train_split"]
+    baselines = FHOBaselines.fit(split_of(train_split, saved["data"]["root"])) if cfg.baselines else None
     loader = DataLoader(
         dataset, batch_size=cfg.batch_size, num_workers=cfg.num_workers, collate_fn=fho_collate
     )
@@ -126,6 +129,7 @@ def evaluate(cfg: EvalFHOConfig) -> dict:
         "checkpoint": str(ckpt),
         "split": cfg.split,
         "data_root": str(dataset.root),
+        **({"baselines_fitted_on": f"{saved['data']['root']}:{train_split}"} if baselines else {}),
         **metrics[RUN].compute(),
         "compared": {name: m.compute() for name, m in metrics.items() if name != RUN},
         "notes": [*(baselines.notes if baselines else ()), *_split_notes(metrics[RUN])],

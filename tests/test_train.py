@@ -262,6 +262,15 @@ def test_eval_fho_scores_the_baselines_and_the_frozen_base_decoder_on_the_same_c
     assert f"| oscc_accuracy | {table[RUN]['oscc_accuracy']['value']:.3f}" in comparison_table(table)
     with pytest.raises(ValueError, match="that run fine-tuned its encoder"):
         evaluate(dataclasses.replace(cfg, frozen_base_run=str(out)))
+    # on other clips (--data_root: a held-out set), the baselines are still those of the run's own training
+    # split: majority class 0 there (2 of 4 positive), 1 in the other set's training split (all positive)
+    other = tmp_path / "other"
+    write_fixture(other, "train", fmt="jpeg", include_real_row=False, n_pos=3, n_neg=0)
+    write_fixture(other, "val", fmt="jpeg", include_real_row=False, n_pos=1, n_neg=3)
+    held_out = evaluate(EvalFHOConfig(run=str(out), split="val", data_root=str(other), num_workers=0))
+    assert held_out["data_root"] == str(other) and held_out["oscc_clips"] == 4
+    assert held_out["baselines_fitted_on"] == f"{fho_root}:train"
+    assert held_out["compared"][OSCC_BASELINE]["oscc_accuracy"] == 0.75
 
 
 def test_unreadable_clips_are_skipped_counted_and_reported(tmp_path):
