@@ -10,7 +10,11 @@
 # Knobs (environment): OUT, NAME (the run's folder), DATA (the clips' folder in OUT; clips made with other
 # settings than asked are refused, never reused), TASKS (JSON list of lerobot-tfd-synth tasks),
 # TRAIN_ROLLOUTS, VAL_ROLLOUTS, TRAIN_PERTURBED, VAL_PERTURBED, IMAGE_SIZE, FRAMES, STEPS, BATCH, LR, WARMUP,
-# EVAL_FREQ, FROZEN=false to skip the frozen-base run. Writes <OUT>/<NAME>/summary.md: the wall times, the
+# EVAL_FREQ, FROZEN=false to skip the frozen-base run, TRAIN_FLAGS (more lerobot-tfd-train flags for both runs,
+# e.g. "--decoder.pnr_weight=3"), TEST_SEED (also score the runs on held-out clips of that lerobot-tfd-synth
+# seed -- a set no budget was chosen on -- made in <OUT>/sim_fho_<IMAGE_SIZE>px_test_seed<TEST_SEED> with
+# TEST_ROLLOUTS=16 state changes and TEST_PERTURBED=8 perturbed rollouts per task in its val split, into
+# eval_test.json; or TEST_ROOT=<clips made elsewhere>). Writes <OUT>/<NAME>/summary.md: the wall times, the
 # final metrics with their intervals against every baseline, and the curve (<OUT>/<NAME>/tfd/learning_curves.png).
 set -euo pipefail
 HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -63,7 +67,7 @@ train() {  # train <folder> [extra flags...]
     "$BIN/lerobot-tfd-train" --encoder="$BASE" --decoder.tasks=all --decoder.num_frames="$FRAMES" \
         --data.root="$FHO" --data.image_size="$IMAGE_SIZE" --steps="$STEPS" --batch_size="$BATCH" --lr="$LR" \
         --warmup_steps="$WARMUP" --eval_freq="$EVAL_FREQ" --log_freq=50 --save_freq="$EVAL_FREQ" --keep_checkpoints=2 --seed=0 \
-        --output_dir="$dir" --resume="$resume" "$@"
+        --output_dir="$dir" --resume="$resume" ${TRAIN_FLAGS:-} "$@"
     echo "$(seconds "$t0")" >> "$OUT/$NAME/$(basename "$dir")_train_s.txt"
 }
 
@@ -79,3 +83,17 @@ fi
 log "perceptual metrics beside the baselines"
 "$BIN/lerobot-tfd-eval-fho" --run="$OUT/$NAME/tfd" --split=val --num_workers=2 "${FROZEN_ARG[@]}" \
     --output="$OUT/$NAME/eval_val.json" | tee "$OUT/$NAME/summary.md"
+if [[ -n "${TEST_SEED:-}" && -z "${TEST_ROOT:-}" ]]; then
+    TEST_ROOT="$OUT/sim_fho_${IMAGE_SIZE}px_test_seed$TEST_SEED"
+    if [[ ! -f "$TEST_ROOT/meta.json" ]]; then
+        log "held-out clips, seed $TEST_SEED"
+        "$BIN/lerobot-tfd-synth" --out="$TEST_ROOT" --overwrite=true --seed="$TEST_SEED" \
+            --image_size="$IMAGE_SIZE" --window=32 --tasks="$TASKS" --train_rollouts=1 --train_perturbed=1 \
+            --val_rollouts="${TEST_ROLLOUTS:-16}" --val_perturbed="${TEST_PERTURBED:-8}"
+    fi
+fi
+if [[ -n "${TEST_ROOT:-}" ]]; then
+    log "... and on the held-out clips of $TEST_ROOT"
+    "$BIN/lerobot-tfd-eval-fho" --run="$OUT/$NAME/tfd" --split=val --data_root="$TEST_ROOT" --num_workers=2 \
+        "${FROZEN_ARG[@]}" --output="$OUT/$NAME/eval_test.json" | tee "$OUT/$NAME/summary_test.md"
+fi

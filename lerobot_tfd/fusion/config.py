@@ -50,6 +50,11 @@ class FusionConfig:
         loss_ce, loss_bbox, loss_giou: SCOD loss term weights; `no_object_weight` down-weights no-object in
             CE.
         init_log_var: initial s_i = log(sigma_i^2) of the uncertainty weighting (0: sigma 1).
+        oscc_weight, pnr_weight, scod_weight: fixed multipliers w_i on each task loss inside the uncertainty
+            weighting, 0.5 exp(-s_i) w_i L_i + 0.5 s_i (1: the paper). Where the s_i have time to reach their
+            optimum (s_i = log(w_i L_i)) a constant w_i is absorbed by them; on short budgets, where they stay
+            near their start (sigmas 0.89-1.08 after 1500 steps at 3e-4 here), w_i sets the tasks' shares of
+            the gradient -- e.g. SCOD's loss is 3-5x PNR's on the simulated clips and takes most of it.
         aux_loss: DETR's auxiliary decoding losses. While training, the decoder also applies the SCOD heads
             after each of its first `num_layers - 1` layers (`aux_outputs`); each layer is matched on its own
             and its CE / L1 / GIoU, weighted as the last layer's, join the SCOD task loss (logged as
@@ -77,6 +82,9 @@ class FusionConfig:
     loss_giou: float = 2.0
     no_object_weight: float = 0.1
     init_log_var: float = 0.0
+    oscc_weight: float = 1.0
+    pnr_weight: float = 1.0
+    scod_weight: float = 1.0
     aux_loss: bool = False
 
     def __post_init__(self) -> None:
@@ -94,12 +102,21 @@ class FusionConfig:
             raise ValueError(f"`video_h_t` must be 'cls' or 'cls+frames', got {self.video_h_t!r}")
         if not self.scod_classes:
             raise ValueError("`scod_classes` must name at least one class")
+        for task in ("oscc", "pnr", "scod"):
+            weight = getattr(self, f"{task}_weight")
+            if not weight > 0:  # also refuses NaN
+                raise ValueError(f"`{task}_weight` must be > 0, got {weight}")
         if self.cost_class == self.cost_bbox == self.cost_giou == 0:
             raise ValueError("the matching costs `cost_class`, `cost_bbox`, `cost_giou` cannot all be 0")
 
     @property
     def active_tasks(self) -> tuple[str, ...]:
         return TASK_SETS[self.tasks]
+
+    @property
+    def task_weights(self) -> dict[str, float]:
+        """w_i of the active tasks (`oscc_weight`, `pnr_weight`, `scod_weight`)."""
+        return {t: float(getattr(self, f"{t}_weight")) for t in self.active_tasks}
 
     @property
     def uses_time(self) -> bool:

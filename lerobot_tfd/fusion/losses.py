@@ -12,8 +12,9 @@
   DETR, their sum over the processes divided by the world size, then clamped at 1; so the L1 / GIoU terms
   averaged over the processes (what DDP's gradient averaging does) equal those of one process on the joined
   batch. CE, OSCC and PNR are per-process means, as in DETR.
-* Total: sum_i 0.5 * exp(-s_i) * L_i + 0.5 * s_i with learned s_i = log sigma_i^2 (Kendall et al. 2018;
-  equal to Eq. 5's 1/(2 sigma^2) L + log sigma).
+* Total: sum_i 0.5 * exp(-s_i) * w_i * L_i + 0.5 * s_i with learned s_i = log sigma_i^2 (Kendall et al.
+  2018; equal to Eq. 5's 1/(2 sigma^2) L + log sigma) and fixed task weights w_i (`FusionConfig.oscc_weight`,
+  ...; 1, the paper, by default).
 
 Every term is averaged over the samples labelled for it (`oscc_mask`, `pnr_mask`, `scod_mask`), so a batch may
 mix OSCC/PNR clips and SCOD frames. A task with no labelled sample in the batch drops out of that step's sum;
@@ -22,10 +23,11 @@ samples are made and batched (`lerobot_tfd.data.contract.check_boxes`).
 
 `TFDCriterion.forward` returns (total, terms); the terms dict holds, for the tasks labelled in the batch:
 
-    oscc, pnr, scod                     the task losses L_i, before the uncertainty weighting
+    oscc, pnr, scod                     the task losses L_i, before the weights and the uncertainty weighting
     scod_ce, scod_l1, scod_giou         the SCOD parts of the last decoder layer, unweighted
     scod_ce_<i>, scod_l1_<i>, ...       the same for decoder layer i (0-based), with `aux_outputs`
-    weighted_oscc, weighted_pnr, ...    each task's share 0.5 * exp(-s_i) * L_i + 0.5 * s_i; they sum to total
+    weighted_oscc, weighted_pnr, ...    each task's share 0.5 * exp(-s_i) * w_i * L_i + 0.5 * s_i; they sum
+                                        to total
 """
 
 from __future__ import annotations
@@ -44,16 +46,20 @@ Matches = list[tuple[Tensor, Tensor]]
 
 
 class UncertaintyWeighting(nn.Module):
-    """Learned log-variances s_i, one per task: total = sum_i 0.5 exp(-s_i) L_i + 0.5 s_i."""
+    """Learned log-variances s_i, one per task: total = sum_i 0.5 exp(-s_i) w_i L_i + 0.5 s_i, with fixed
+    task weights w_i (default 1: the paper's Eq. 5)."""
 
-    def __init__(self, tasks: tuple[str, ...], init: float = 0.0) -> None:
+    def __init__(
+        self, tasks: tuple[str, ...], init: float = 0.0, weights: dict[str, float] | None = None
+    ) -> None:
         super().__init__()
         self.log_vars = nn.ParameterDict({t: nn.Parameter(torch.tensor(float(init))) for t in tasks})
+        self.weights = {t: float((weights or {}).get(t, 1.0)) for t in tasks}
 
     def contributions(self, losses: dict[str, Tensor]) -> dict[str, Tensor]:
-        """Each task's term 0.5 exp(-s_i) L_i + 0.5 s_i, by task."""
+        """Each task's term 0.5 exp(-s_i) w_i L_i + 0.5 s_i, by task."""
         return {
-            t: 0.5 * torch.exp(-self.log_vars[t]) * loss + 0.5 * self.log_vars[t]
+            t: 0.5 * torch.exp(-self.log_vars[t]) * self.weights[t] * loss + 0.5 * self.log_vars[t]
             for t, loss in losses.items()
         }
 
@@ -116,7 +122,7 @@ class TFDCriterion(nn.Module):
         weight = torch.ones(cfg.num_classes + 1)
         weight[-1] = cfg.no_object_weight
         self.register_buffer("class_weight", weight)
-        self.weighting = UncertaintyWeighting(self.tasks, cfg.init_log_var)
+        self.weighting = UncertaintyWeighting(self.tasks, cfg.init_log_var, cfg.task_weights)
 
     # ------------------------------------------------------------------------------------------ OSCC, PNR
     def loss_oscc(self, out: dict[str, Tensor], batch: dict) -> Tensor | None:

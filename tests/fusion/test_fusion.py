@@ -327,6 +327,22 @@ def test_weighted_terms_are_each_tasks_share_of_the_total():
     torch.testing.assert_close(terms["scod"], sum(w * terms[f"scod_{k}"] for k, w in weights.items()))
 
 
+def test_task_weights_multiply_each_task_loss_inside_the_uncertainty_weighting():
+    plain = TFDCriterion(tiny_config(init_log_var=0.3))
+    crit = TFDCriterion(tiny_config(init_log_var=0.3, pnr_weight=3.0, scod_weight=0.5))
+    _, base = plain(_outputs(), make_batch())
+    total, terms = crit(_outputs(), make_batch())
+    for task, w in (("oscc", 1.0), ("pnr", 3.0), ("scod", 0.5)):
+        torch.testing.assert_close(terms[task], base[task])  # the logged L_i stay unweighted
+        torch.testing.assert_close(terms[f"weighted_{task}"], 0.5 * math.exp(-0.3) * w * base[task] + 0.15)
+    torch.testing.assert_close(total, terms["weighted_oscc"] + terms["weighted_pnr"] + terms["weighted_scod"])
+    time_only = TFDCriterion(tiny_config(tasks="time", pnr_weight=3.0))
+    assert time_only.weighting.weights == {"oscc": 1.0, "pnr": 3.0}
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="`pnr_weight` must be > 0"):
+            tiny_config(pnr_weight=bad)
+
+
 def test_num_boxes_is_reduced_once_per_call_even_without_scod_samples():
     """`reduce_sum` is a collective: it runs on every call, also when this process has no SCOD sample."""
     calls = []
