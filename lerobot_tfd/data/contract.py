@@ -55,7 +55,8 @@ SAMPLE_KEYS = (
 
 
 def default_keyframe(num_frames: int) -> int:
-    """The keyframe of a clip whose PNR / box frame is unknown (negatives, inference): the middle frame."""
+    """The keyframe of every OSCC/PNR clip (positive or not, training or inference): the middle frame. Only a
+    SCOD sample's keyframe is its annotated frame."""
     return num_frames // 2
 
 

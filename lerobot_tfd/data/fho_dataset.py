@@ -260,10 +260,13 @@ class FHODataset(Dataset):
         pixels, frames = self.store.read_oscc(clip, frames)
         video = to_tensor(pixels)
         if clip.state_change:
-            k = nearest_index(frames, clip.pnr_frame)
-            pnr, keyframe = contract.one_hot_pnr(t, k), k
+            pnr = contract.one_hot_pnr(t, nearest_index(frames, clip.pnr_frame))
         else:
-            pnr, keyframe = contract.uniform_pnr(t), contract.default_keyframe(t)
+            pnr = contract.uniform_pnr(t)
+        # The middle frame for every OSCC/PNR clip, with or without a state change, in training as at
+        # inference: a keyframe at the labelled PNR frame would hand the decoder both answers (the PNR frame's
+        # features beside the clip's, and "keyframe off the middle" = a state change).
+        keyframe = contract.default_keyframe(t)
         video, _ = self._transform(video, None, rng)
         return {
             "frames": video,

@@ -12,8 +12,11 @@ the paper leaves open (shared/reference "Decisions left open"):
    d_model, with a *learned* temporal position embedding of T entries (appendix: "a learnable time positional
    encoding"). For the TimeSformer the appendix uses the single clip CLS token (`video_h_t="cls"`);
    `"cls+frames"` adds the per-frame tokens of the joint pass.
-3. Keyframe for `h_s`: the labelled PNR / box frame when known (training positives, SCOD frames), otherwise
-   the middle frame T // 2 (negatives, inference) -- `lerobot_tfd.data.contract.default_keyframe`.
+3. Keyframe for `h_s`: the annotated frame of a SCOD sample (Ego4D's SCOD gives it as an input), and the
+   middle frame T // 2 of every OSCC/PNR clip, positive or not, in training as at inference
+   (`lerobot_tfd.data.contract.default_keyframe`). Until 2026-12-24 positives had their labelled PNR frame
+   there, in validation too: a leak of both answers (the PNR frame's features, and "keyframe off the middle"
+   = a state change), which made OSCC trivial even on the frozen base.
 4. Mixing OSCC/PNR and SCOD data: one shuffled stream of both clip sets; every sample carries per-task masks
    and each loss averages over the samples labelled for it (`TFDCriterion`).
 5. SCOD classes: hand and object-of-change (+ no-object); left and right hand merged because flip augmentation

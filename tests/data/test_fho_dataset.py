@@ -58,7 +58,7 @@ def test_reads_the_real_sample_row(root):
     frames = _frame_numbers(sample)
     assert frames[0] == 34 and frames == spread_frames(34, 274, 16)  # validation: the whole window
     k = int(sample["pnr_target"].argmax())
-    assert k == nearest_index(frames, 157) and int(sample["keyframe"]) == k
+    assert k == nearest_index(frames, 157) and int(sample["keyframe"]) == 16 // 2  # never the label's frame
     assert abs(frames[k] - 157) <= (274 - 34) / 16 / 2 + 1
     assert sample["oscc_label"] == 1 and sample["pnr_target"].sum() == pytest.approx(1.0)
 
@@ -82,6 +82,18 @@ def test_negatives_get_uniform_pnr_and_the_middle_keyframe(root):
     neg = next(ds[i] for i in range(len(ds)) if ds.items[i][1].pnr_frame is None)
     assert neg["oscc_label"] == 0 and torch.allclose(neg["pnr_target"], torch.full((8,), 1 / 8))
     assert int(neg["keyframe"]) == 4 and int(neg["meta"]["pnr_frame"]) == -1
+
+
+def test_the_keyframe_of_an_oscc_pnr_clip_carries_no_label(root):
+    """Positives and negatives get the same (middle) keyframe in training and in validation: a keyframe at the
+    labelled PNR frame would give the decoder the PNR's features and, by its position, the OSCC label."""
+    for split, train in (("train", True), ("val", False)):
+        ds = FHODataset(root, split, num_frames=8, image_size=32, tasks=("oscc", "pnr"), train=train)
+        samples = [ds[i] for i in range(len(ds))]
+        positives = [s for s in samples if int(s["oscc_label"]) == 1]
+        assert positives and len(positives) < len(samples), split  # both kinds present
+        assert {int(s["keyframe"]) for s in samples} == {4}, split
+        assert {int(s["pnr_target"].argmax()) for s in positives} != {4}, split  # the labels do differ
 
 
 def _box_pixels(sample: dict) -> list[float]:
