@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
-# The README's test command: set the machine up (scripts/setup.sh), then run the whole test suite.
-# Extra arguments go to pytest, e.g. `scripts/test.sh -m "not slow"` for the fast set; TEST_WORKERS=1 for one
-# process instead of two workers.
+# The README's test command: set the machine up (scripts/setup.sh), then run the whole test suite in two parts,
+# each timed: the main suite (`-m "not slow"`), then the end-to-end set (`-m slow`: real CLIs, simulators, the
+# SLURM cluster). Both always run; the script fails if either does. Extra arguments replace the two parts by one
+# pytest run with them, e.g. `scripts/test.sh -m "not slow"` or `scripts/test.sh tests/test_train.py`;
+# TEST_WORKERS=1 for one process instead of two workers.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -25,13 +27,29 @@ lint=$?
 workers="${TEST_WORKERS:-2}"
 dist=()
 [ "$workers" -gt 1 ] && dist=(-n "$workers" --dist loadfile)
-.venv/bin/python -m pytest "${dist[@]}" "$@"
-rc=$?
-set -e
-if [ "$rc" -eq 5 ]; then
-    echo "[test] error: pytest collected no tests; that is a failure, not a pass" >&2
-    exit 1
+rc=0
+summary=()
+run_set() {  # run_set <name> [pytest arguments...]: one pytest run, timed; exit 5 (nothing collected) fails
+    local name=$1 t0 code
+    shift
+    t0=$(date +%s)
+    .venv/bin/python -m pytest "${dist[@]}" "$@"
+    code=$?
+    if [ "$code" -eq 5 ]; then
+        echo "[test] error: pytest collected no tests for the $name; that is a failure, not a pass" >&2
+        code=1
+    fi
+    summary+=("$name: exit $code in $(( $(date +%s) - t0 )) s")
+    [ "$code" -ne 0 ] && rc=$code
+}
+if [ "$#" -gt 0 ]; then
+    run_set "tests" "$@"
+else
+    run_set "main suite (not slow)" -m "not slow"
+    run_set "end-to-end set (slow)" -m slow
 fi
+set -e
+for line in "${summary[@]}"; do echo "[test] $line"; done
 if [ "$lint" -ne 0 ]; then
     echo "[test] error: ruff found problems (see above)" >&2
     [ "$rc" -eq 0 ] && rc=1
