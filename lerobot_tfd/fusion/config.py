@@ -16,7 +16,8 @@ the paper leaves open (shared/reference "Decisions left open"):
    middle frame T // 2 of every OSCC/PNR clip, positive or not, in training as at inference
    (`lerobot_tfd.data.contract.default_keyframe`). Until 2026-12-24 positives had their labelled PNR frame
    there, in validation too: a leak of both answers (the PNR frame's features, and "keyframe off the middle"
-   = a state change), which made OSCC trivial even on the frozen base.
+   = a state change). The encoders trained with it had not learned to use it (re-scored with the middle
+   keyframe, every metric moved by at most 0.002; benchmarks/results/tfd_budget_2026-12-24).
 4. Mixing OSCC/PNR and SCOD data: one shuffled stream of both clip sets; every sample carries per-task masks
    and each loss averages over the samples labelled for it (`TFDCriterion`).
 5. SCOD classes: hand and object-of-change (+ no-object); left and right hand merged because flip augmentation
