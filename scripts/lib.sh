@@ -85,6 +85,14 @@ pip_install() {
     echo "$want" > "$stamp"
 }
 
+# DIST: pytest-xdist's flags for TEST_WORKERS workers (default 2, one per core of this machine; tests/conftest.py
+# pins each to one thread), test files handed out whole; none for TEST_WORKERS=1 (one process).
+pytest_dist_flags() {
+    DIST=()
+    [ "${TEST_WORKERS:-2}" -gt 1 ] && DIST=(-n "${TEST_WORKERS:-2}" --dist loadfile)
+    return 0
+}
+
 # Megabytes free on the filesystem that holds DIR.
 free_mb() {
     df -Pm "$1" | awk 'NR==2 {print $4}'

@@ -24,16 +24,14 @@ lint=$?
 # Two workers (pytest-xdist), each with one of this machine's two cores (tests/conftest.py), test files handed
 # out whole with the end-to-end ones first: the suite's wall time nearly halves (README, "Tests").
 # TEST_WORKERS=1 runs everything in this process.
-workers="${TEST_WORKERS:-2}"
-dist=()
-[ "$workers" -gt 1 ] && dist=(-n "$workers" --dist loadfile)
+pytest_dist_flags
 rc=0
 summary=()
 run_set() {  # run_set <name> [pytest arguments...]: one pytest run, timed; exit 5 (nothing collected) fails
     local name=$1 t0 code
     shift
     t0=$(date +%s)
-    .venv/bin/python -m pytest "${dist[@]}" "$@"
+    .venv/bin/python -m pytest "${DIST[@]}" "$@"
     code=$?
     if [ "$code" -eq 5 ]; then
         echo "[test] error: pytest collected no tests for the $name; that is a failure, not a pass" >&2

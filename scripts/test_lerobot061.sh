@@ -19,10 +19,8 @@ export MUJOCO_GL="${MUJOCO_GL:-osmesa}" PYOPENGL_PLATFORM="${PYOPENGL_PLATFORM:-
 set +e
 # Two workers, as the main suite (TEST_WORKERS=1 for one process): its longest test, tfd_act recorded, trained,
 # resumed and evaluated for a whole 500-step episode, takes ~40 % of the job alone (216 of 542 s, 2026-12-24).
-workers="${TEST_WORKERS:-2}"
-dist=()
-[ "$workers" -gt 1 ] && dist=(-n "$workers" --dist loadfile)
-"$VENV/bin/python" -m pytest "${dist[@]}" -m lerobot_compat -p no:cacheprovider "$@"
+pytest_dist_flags
+"$VENV/bin/python" -m pytest "${DIST[@]}" -m lerobot_compat -p no:cacheprovider "$@"
 rc=$?
 set -e
 if [ "$rc" -eq 5 ]; then
