@@ -207,7 +207,9 @@ def test_readouts_pair_the_same_frames_and_an_encoder_against_itself_is_cka_1(ro
     assert rows["a2"]["cka_to_first"]["value"] == pytest.approx(1.0, abs=1e-9)
     assert rows["b"]["cka_to_first"]["value"] < 0.999
     lo, hi = rows["b"]["cka_to_first"]["ci95"]
-    assert lo <= rows["b"]["cka_to_first"]["value"] <= hi
+    # Two held-out episodes: a resample of both (in either order) is the whole set again, whose CKA the
+    # bootstrap computes through the frames' Gram matrices and the value directly -- equal up to rounding.
+    assert lo - 1e-12 <= rows["b"]["cka_to_first"]["value"] <= hi + 1e-12
     assert summary["encoders"]["a2"]["difference_to_first"]["value"] == 0.0
     dims = {label: enc["embedding_dims"] for label, enc in summary["encoders"].items()}
     assert dims["a"] == dims["a2"] != dims["b"] == 1280
