@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -88,6 +89,24 @@ def test_runner_writes_table_curves_and_json_and_resumes_exactly(tmp_path, monke
         run_benchmark(tiny(tmp_path, **cfg))
     with pytest.raises(ValueError, match="steps: saved 4, now 6"):
         run_benchmark(tiny(tmp_path, steps=6, resume=True, **cfg))
+    # the same path holding another network (fine-tuned again in place) is refused, naming the encoder
+    encoder_dir = tmp_path / "tfd_run" / "encoder"
+    shutil.copytree(encoder_dir, tmp_path / "tfd_run_kept")
+    moved = TFDEncoder.from_pretrained(encoder_dir)
+    with torch.no_grad():
+        next(moved.parameters()).add_(1e-3)
+    moved.save_pretrained(encoder_dir)
+    refused = r"not the network its finished runs .*tfd \(.*tfd_run\): saved (\w{12}), now (?!\1)\w{12}"
+    with pytest.raises(ValueError, match=refused):
+        run_benchmark(tiny(tmp_path, resume=True, **cfg))
+    shutil.rmtree(encoder_dir)
+    shutil.copytree(tmp_path / "tfd_run_kept", encoder_dir)
+    # a benchmark saved before the digests were recorded resumes, saying that it could not check them
+    config_file = tmp_path / "bench" / "benchmark_config.json"
+    saved_config = json.loads(config_file.read_text())
+    assert set(saved_config["encoder_digests"]) == {"base", "tfd"}
+    assert saved_config["encoder_digests"]["base"] == "random"
+    config_file.write_text(json.dumps({k: v for k, v in saved_config.items() if k != "encoder_digests"}))
     # resumed, and killed again in the middle of tfd's final evaluation (its second episode)
     monkeypatch.setattr(evaluation, "eval_policy_all", interrupted)
     calls.update(n=0, kill_at=3, seeds=[])
@@ -95,6 +114,8 @@ def test_runner_writes_table_curves_and_json_and_resumes_exactly(tmp_path, monke
         run_benchmark(tiny(tmp_path, resume=True, **cfg))
     # the cut-short step-2 evaluation, then the final one
     assert calls["seeds"] == [100_000, 100_000, 100_001]
+    assert "encoders are the networks its finished runs used cannot be checked" in caplog.text
+    assert json.loads(config_file.read_text())["encoder_digests"] == saved_config["encoder_digests"]
     calls.update(n=0, kill_at=-1, seeds=[])
     results = run_benchmark(tiny(tmp_path, resume=True, **cfg))
     assert calls["seeds"] == [100_001, 100_002]  # only the episodes the kill left out

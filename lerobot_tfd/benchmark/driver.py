@@ -26,6 +26,7 @@ from lerobot_tfd.benchmark.offline_table import offline_summary
 from lerobot_tfd.benchmark.plan import Plan, make_plan, stage_made
 from lerobot_tfd.benchmark.readouts_table import readout_lines, readout_summary
 from lerobot_tfd.benchmark.report import build_table, plot_curves, summarize
+from lerobot_tfd.benchmark.stages import encoder_digest
 from lerobot_tfd.benchmark.state import RUN_STATE_FILE, BCRunState
 from lerobot_tfd.cli import run_cli
 from lerobot_tfd.errors import UserInputError
@@ -33,6 +34,7 @@ from lerobot_tfd.integrity import IntegrityError, read_json
 from lerobot_tfd.rundir import atomic_write_json, atomic_write_text, check_same_settings
 
 logger = logging.getLogger("lerobot_tfd.benchmark")
+DIGESTS_KEY = "encoder_digests"  # in benchmark_config.json and results.json: {label: `encoder_digest`}
 
 
 class CellsFailedError(RuntimeError):
@@ -53,6 +55,8 @@ def run_benchmark(cfg: BenchmarkConfig) -> dict:
     current = config_record(cfg)
     if cfg.table_only:
         return table_so_far(cfg, out)
+    digests = {arm.label: encoder_digest(cfg, arm) for arm in cfg.arms()}
+    current[DIGESTS_KEY] = digests
     _check_resume(cfg, out, current)
     out.mkdir(parents=True, exist_ok=True)
     index, count = parse_shard(cfg.shard)
@@ -94,7 +98,7 @@ def run_benchmark(cfg: BenchmarkConfig) -> dict:
                 "shard %d/%d: %d cells done; aggregate with --table_only=true", index, count, len(plan.cells)
             )
             return {"shard": cfg.shard, "cells": [c.id for c in plan.cells]}
-        return _write_results(cfg, out, plan, round(time.perf_counter() - t0, 1))
+        return _write_results(cfg, out, plan, round(time.perf_counter() - t0, 1), digests)
     finally:
         lease.release()
 
@@ -126,7 +130,7 @@ def measured_cell_seconds(out: Path) -> float | None:
     return max(seconds) if seconds else None
 
 
-def _write_results(cfg: BenchmarkConfig, out: Path, plan: Plan, seconds: float) -> dict:
+def _write_results(cfg: BenchmarkConfig, out: Path, plan: Plan, seconds: float, digests: dict) -> dict:
     runs = [
         run_record(
             cfg, arm, c.task, c.view, c.seed, BCRunState.read(_state_file(out, arm, c.task, c.view, c.seed))
@@ -139,7 +143,7 @@ def _write_results(cfg: BenchmarkConfig, out: Path, plan: Plan, seconds: float) 
     markdown += "\n".join(readout_lines(cfg, readouts)) + "\n" * bool(readouts)
     atomic_write_text(out / "results.md", markdown)
     results = {
-        "config": config_record(cfg),
+        "config": config_record(cfg) | {DIGESTS_KEY: digests},
         "table": table,
         "paired": paired,
         "runs": runs,
@@ -218,6 +222,33 @@ def _check_resume(cfg: BenchmarkConfig, out: Path, current: dict) -> None:
     config_file = out / CONFIG_FILE
     saved = _saved_config(config_file) if config_file.exists() else {}
     check_same_settings(saved, current, RESUME_KEYS, what=str(out))
+    _check_same_encoders(saved, current, out)
+
+
+def _check_same_encoders(saved: dict, current: dict, out: Path) -> None:
+    """The encoders a resumed benchmark compares are the networks its finished runs were made with: same path
+    or name is not enough (a fine-tuning run redone in place, a checkpoint replaced, a machine where the
+    encoder was trained again). A changed digest is refused, naming the encoder; a benchmark started before
+    the digests were recorded is resumed with a warning that this could not be checked."""
+    before = saved.get(DIGESTS_KEY)
+    if before is None:
+        logger.warning(
+            "%s was started before benchmarks recorded their encoders' digests: that its encoders are the "
+            "networks its finished runs used cannot be checked",
+            out,
+        )
+        return
+    encoders = dict(zip(current["labels"], current["encoders"], strict=True))
+    changed = [
+        f"{label} ({encoders[label]}): saved {before.get(label)}, now {digest}"
+        for label, digest in current[DIGESTS_KEY].items()
+        if before.get(label) != digest
+    ]
+    if changed:
+        raise UserInputError(
+            f"cannot resume {out}: an encoder is not the network its finished runs were made with (weight "
+            f"digests: {'; '.join(changed)}); restore those weights, or pass another --output_dir"
+        )
 
 
 def _saved_config(path: Path) -> dict:

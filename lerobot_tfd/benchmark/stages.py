@@ -108,9 +108,26 @@ def embedded_dataset(cfg: BenchmarkConfig, arm: Arm, repo_id: str, root: Path) -
 
 def embedded_root(cfg: BenchmarkConfig, arm: Arm, root: Path) -> tuple[int | None, Path]:
     """(image size, root) of `arm`'s embeddings of the demonstrations in `root`."""
-    size = cfg.image_size if arm.encoder in available_backbones() else None
+    size = _size_of(cfg, arm)
     name = f"{root.name}_emb_{_identity_digest(arm.encoder, arm.weights, size)}"
     return size, Path(cfg.data_dir).expanduser() / name
+
+
+def encoder_digest(cfg: BenchmarkConfig, arm: Arm) -> str:
+    """What `arm`'s runs were made with, as a resumed benchmark checks it: the 12-hex-digit digest of the
+    encoder's identity (backbone, image size, preprocessing, a hash of every weight) -- the digest its
+    embeddings are named by -- or `random` for a randomly initialised backbone (another network for every
+    seed, by design). A saved encoder retrained in place, or another checkpoint under the same path, gets
+    another digest."""
+    if not fixed_weights(arm):
+        return RANDOM_WEIGHTS
+    return _identity_digest(arm.encoder, arm.weights, _size_of(cfg, arm))
+
+
+def _size_of(cfg: BenchmarkConfig, arm: Arm) -> int | None:
+    """The image size `arm`'s encoder is built at: the benchmark's for a backbone name, its own (None) for a
+    saved encoder or a Hub id."""
+    return cfg.image_size if arm.encoder in available_backbones() else None
 
 
 def _embed(
@@ -137,8 +154,22 @@ def fixed_weights(arm: Arm) -> bool:
     return not (arm.encoder in available_backbones() and arm.weights == RANDOM_WEIGHTS)
 
 
-@functools.cache
 def _identity_digest(encoder: str, weights: str | None, size: int | None) -> str:
-    """12 hex digits naming an encoder's identity (backbone, size, preprocessing, weights)."""
+    """12 hex digits naming an encoder's identity (backbone, size, preprocessing, weights); computed once per
+    process for each version of its files (a file rewritten since is read again)."""
+    return _digest_of(encoder, weights, size, _files_stamp(encoder, weights))
+
+
+@functools.cache
+def _digest_of(encoder: str, weights: str | None, size: int | None, _stamp: tuple) -> str:
     identity = load_encoder(encoder, weights=weights, image_size=size).identity()
     return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def _files_stamp(encoder: str, weights: str | None) -> tuple:
+    """(path, size, mtime) of every local file the encoder's weights are read from."""
+    files = [Path(weights)] if weights not in (None, RANDOM_WEIGHTS) else []
+    path = Path(encoder).expanduser()
+    if path.is_dir():
+        files += sorted(f for f in path.rglob("*") if f.is_file())
+    return tuple((str(f), f.stat().st_size, f.stat().st_mtime_ns) for f in files)
