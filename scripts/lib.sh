@@ -87,9 +87,14 @@ pip_install() {
 
 # DIST: pytest-xdist's flags for TEST_WORKERS workers (default 2, one per core of this machine; tests/conftest.py
 # pins each to one thread), test files handed out whole; none for TEST_WORKERS=1 (one process).
+# `pytest_dist_flags keep_order`: the files in the order tests/conftest.py gives (its LONGEST_FILES first), not
+# xdist's default of the files with the most tests first -- what the LeRobot 0.6.1 job wants (296 against 376 s
+# of tests, one after the other on 2026-12-25: its longest test then starts first), not the two parts of the
+# main job (367 / 560 s in that order, 340 / 506 s in xdist's, the same hour).
 pytest_dist_flags() {
     DIST=()
     [ "${TEST_WORKERS:-2}" -gt 1 ] && DIST=(-n "${TEST_WORKERS:-2}" --dist loadfile)
+    [ "${TEST_WORKERS:-2}" -gt 1 ] && [ "${1:-}" = keep_order ] && DIST+=(--no-loadscope-reorder)
     return 0
 }
 

@@ -18,8 +18,9 @@ log "ready: $("$VENV/bin/python" -c 'import lerobot, torch; print(f"lerobot {ler
 export MUJOCO_GL="${MUJOCO_GL:-osmesa}" PYOPENGL_PLATFORM="${PYOPENGL_PLATFORM:-osmesa}"
 set +e
 # Two workers, as the main suite (TEST_WORKERS=1 for one process): its longest test, tfd_act recorded, trained,
-# resumed and evaluated for a whole 500-step episode, takes ~40 % of the job alone (216 of 542 s, 2026-12-24).
-pytest_dist_flags
+# resumed and evaluated for a whole 500-step episode, takes half the tests' time alone (195 of 383 s,
+# 2026-12-25), so it starts first (keep_order: tests/conftest.py's LONGEST_FILES).
+pytest_dist_flags keep_order
 "$VENV/bin/python" -m pytest "${DIST[@]}" -m lerobot_compat -p no:cacheprovider "$@"
 rc=$?
 set -e
