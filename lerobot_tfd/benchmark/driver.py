@@ -55,8 +55,7 @@ def run_benchmark(cfg: BenchmarkConfig) -> dict:
     current = config_record(cfg)
     if cfg.table_only:
         return table_so_far(cfg, out)
-    digests = {arm.label: encoder_digest(cfg, arm) for arm in cfg.arms()}
-    current[DIGESTS_KEY] = digests
+    current[DIGESTS_KEY] = {arm.label: encoder_digest(cfg, arm) for arm in cfg.arms()}
     _check_resume(cfg, out, current)
     out.mkdir(parents=True, exist_ok=True)
     index, count = parse_shard(cfg.shard)
@@ -98,7 +97,7 @@ def run_benchmark(cfg: BenchmarkConfig) -> dict:
                 "shard %d/%d: %d cells done; aggregate with --table_only=true", index, count, len(plan.cells)
             )
             return {"shard": cfg.shard, "cells": [c.id for c in plan.cells]}
-        return _write_results(cfg, out, plan, round(time.perf_counter() - t0, 1), digests)
+        return _write_results(cfg, out, plan, round(time.perf_counter() - t0, 1), current)
     finally:
         lease.release()
 
@@ -130,7 +129,8 @@ def measured_cell_seconds(out: Path) -> float | None:
     return max(seconds) if seconds else None
 
 
-def _write_results(cfg: BenchmarkConfig, out: Path, plan: Plan, seconds: float, digests: dict) -> dict:
+def _write_results(cfg: BenchmarkConfig, out: Path, plan: Plan, seconds: float, config: dict) -> dict:
+    """The table, `results.json` (with `config`: what `benchmark_config.json` holds) and the curves."""
     runs = [
         run_record(
             cfg, arm, c.task, c.view, c.seed, BCRunState.read(_state_file(out, arm, c.task, c.view, c.seed))
@@ -143,7 +143,7 @@ def _write_results(cfg: BenchmarkConfig, out: Path, plan: Plan, seconds: float, 
     markdown += "\n".join(readout_lines(cfg, readouts)) + "\n" * bool(readouts)
     atomic_write_text(out / "results.md", markdown)
     results = {
-        "config": config_record(cfg) | {DIGESTS_KEY: digests},
+        "config": config,
         "table": table,
         "paired": paired,
         "runs": runs,
