@@ -23,12 +23,11 @@ import dataclasses
 import json
 from pathlib import Path
 
-import draccus
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
-from lerobot_tfd.benchmark import BenchmarkConfig, build_table
+from lerobot_tfd.benchmark import BenchmarkConfig, build_table, config_from_record
 from lerobot_tfd.benchmark.bc_run import heldout_action_errors
 from lerobot_tfd.benchmark.cell import run_dir_of
 from lerobot_tfd.benchmark.offline_table import offline_summary
@@ -72,7 +71,7 @@ def main() -> None:
     if args.heldout_demos < 2:
         raise SystemExit("--heldout_demos must be >= 2: the state probe holds whole episodes out")
     saved = json.loads((args.output_dir / "results.json").read_text())
-    cfg = draccus.decode(BenchmarkConfig, saved["config"])
+    cfg = config_from_record(saved["config"])
     cfg = with_base(cfg, args.base or cfg.labels[0], args.heldout_demos)
     for stage in make_plan(cfg).stages():
         if stage.heldout:

@@ -21,6 +21,7 @@ from lerobot_tfd.benchmark import (
     build_table,
     ci95,
     config,
+    config_from_record,
     evaluation,
     report,
     run_benchmark,
@@ -141,6 +142,11 @@ def test_runner_writes_table_curves_and_json_and_resumes_exactly(tmp_path, monke
     assert (out / "curves_metaworld.png").stat().st_size > 5000
     saved = json.loads((out / "results.json").read_text())
     assert set(saved["table"]) == {"base", "tfd"} and "average" in saved["table"]["tfd"]
+    # the saved config (with the encoders' digests beside the flags) decodes back to the benchmark's config
+    assert saved["config"]["encoder_digests"] == saved_config["encoder_digests"]
+    assert config_from_record(saved["config"]) == dataclasses.replace(
+        tiny(tmp_path, resume=True, **cfg), output_dir=str(out), data_dir=str(tmp_path / "demos")
+    )
     pair = saved["paired"]["tfd"]["all"]
     assert pair["episodes"] == 3 and pair["seeds"] == 1 and pair["method"] == "paired bootstrap over episodes"
     assert set(saved["paired"]["tfd"]) == {"drawer-open-v3", "all", "power"}

@@ -39,7 +39,13 @@ have drawn.
 from lerobot_tfd.benchmark.bc_run import InMemoryFrames, train_tracker
 from lerobot_tfd.benchmark.cell import run_cell, run_dir_of
 from lerobot_tfd.benchmark.config import SUITE_DEFAULTS, Arm, BenchmarkConfig, EvalBudget
-from lerobot_tfd.benchmark.driver import CellsFailedError, main, run_benchmark, table_so_far
+from lerobot_tfd.benchmark.driver import (
+    CellsFailedError,
+    config_from_record,
+    main,
+    run_benchmark,
+    table_so_far,
+)
 from lerobot_tfd.benchmark.launchers import (
     LauncherConfig,
     LauncherError,
@@ -69,6 +75,7 @@ __all__ = [
     "Stage",
     "build_table",
     "ci95",
+    "config_from_record",
     "finished_run",
     "main",
     "make_plan",

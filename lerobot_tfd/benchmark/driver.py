@@ -18,6 +18,8 @@ import logging
 import time
 from pathlib import Path
 
+import draccus
+
 from lerobot_tfd.benchmark.cell import CELLS_DIR, cell_finished, log_path, run_dir_of
 from lerobot_tfd.benchmark.config import CONFIG_FILE, RESUME_KEYS, Arm, BenchmarkConfig, parse_shard
 from lerobot_tfd.benchmark.lease import Lease, LeaseHeld
@@ -121,6 +123,12 @@ def config_record(cfg: BenchmarkConfig) -> dict:
     current = dataclasses.asdict(cfg)
     current["launcher"] = {"type": cfg.launcher.type, **current["launcher"]}
     return current
+
+
+def config_from_record(record: dict) -> BenchmarkConfig:
+    """The `BenchmarkConfig` of a saved record -- `benchmark_config.json`, or the `config` of `results.json` /
+    `results_so_far.json` -- without what the record adds beside the flags (the encoders' digests)."""
+    return draccus.decode(BenchmarkConfig, {k: v for k, v in record.items() if k != DIGESTS_KEY})
 
 
 def measured_cell_seconds(out: Path) -> float | None:
