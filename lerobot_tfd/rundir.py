@@ -46,6 +46,44 @@ def host_name() -> str:
     return re.sub(r"[^A-Za-z0-9_-]", "_", socket.gethostname().split(".")[0]) or "localhost"
 
 
+def machine() -> dict[str, Any]:
+    """What a run's numbers depend on beyond its settings: host, CPU model and the instruction set torch's
+    kernels were picked for, and the versions of the libraries that compute. Fine-tuning and embedding are
+    bitwise reproducible on one CPU type, not across them (AVX2 and AVX-512 kernels round differently):
+    `train_summary.json` and every benchmark cell record carry this, so a result that does not reproduce
+    elsewhere says where it was made."""
+    import platform
+    from importlib import metadata
+
+    import torch
+
+    cpu = platform.processor() or platform.machine()
+    try:  # a VM's model name can be as vague as "AMD EPYC": its family / model numbers say which
+        info = dict(
+            tuple(part.strip() for part in line.split(":", 1))
+            for line in Path("/proc/cpuinfo").read_text().split("\n\n")[0].splitlines()
+            if ":" in line
+        )
+        cpu = f"{info.get('model name', cpu)} (family {info.get('cpu family')}, model {info.get('model')})"
+    except OSError:
+        pass
+    versions = {}
+    for dist in ("torch", "torchvision", "timm", "numpy", "mujoco", "lerobot"):
+        try:
+            versions[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            versions[dist] = None
+    return {
+        "host": host_name(),
+        "cpu": cpu,
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "cores": os.cpu_count(),
+        "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None,
+        "python": platform.python_version(),
+        **versions,
+    }
+
+
 def _side_name(final: Path, kind: str, pid: int | None) -> Path:
     return final.with_name(f".{final.name}.{kind}-{host_name()}-{os.getpid() if pid is None else pid}")
 

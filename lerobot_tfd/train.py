@@ -39,7 +39,7 @@ from lerobot_tfd.data.intervals import metric_intervals
 from lerobot_tfd.data.metrics import FHOMetrics
 from lerobot_tfd.encoders import check_weights_given, load_encoder
 from lerobot_tfd.fusion import FusionConfig, TFDCriterion, TFDModel
-from lerobot_tfd.rundir import atomic_dir, atomic_write_json, check_same_settings, clean_stale_in
+from lerobot_tfd.rundir import atomic_dir, atomic_write_json, check_same_settings, clean_stale_in, machine
 from lerobot_tfd.train_checkpoints import (
     CHECKPOINTS,
     Trainable,
@@ -517,6 +517,7 @@ def finish(
         "validation_baselines": val_baselines,
         "history": state.history,
         "processes": accelerator.num_processes,
+        "machine": machine(),
         "rank_checksums": rank_checksums,
         "train_counts": data.train_set.counts(),
         "val_counts": data.val_set.counts() if data.val_set is not None else None,

@@ -168,6 +168,10 @@ def test_sequential_grid_reruns_no_cell_and_writes_the_same_tables(root, referen
     assert row["ci95"][0] <= row["state_probe_r2"] <= row["ci95"][1] and row["frames"] > 0
     assert "**Representation readouts on 2 held-out demonstrations" in (reference / "results.md").read_text()
     assert {r["threads"] for r in cell_records(reference)} == {1}
+    # each group says the machine it ran on (its CPU's kernels and library versions)
+    assert {r["machine"]["cpu_capability"] for r in cell_records(reference)} == {
+        torch.backends.cpu.get_cpu_capability()
+    }
     tables = (reference / "results.md").read_bytes()
     before = file_times(reference, "runs", "cells")
     with caplog.at_level("INFO", logger="lerobot_tfd.benchmark"):

@@ -119,6 +119,9 @@ def test_saved_encoder_is_a_plain_tfd_encoder_with_its_story(fho_root, tmp_path)
     assert "Fine-tuned with the Task Fusion Decoder" in card and "| tasks | all |" in card
     summary = json.loads((out / "train_summary.json").read_text())
     assert summary["steps"] == 2 and summary["validation"]["oscc_clips"] == 2
+    # where it was made: fine-tuning is bitwise reproducible on one CPU type, not across them
+    assert summary["machine"]["torch"] == torch.__version__.split("+")[0]
+    assert summary["machine"]["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
     ckpt = weights(out / "checkpoints" / "last")
     assert not any(k.startswith("model.decoder") for k in load_file(str(encoder_dir / "model.safetensors")))
     assert any(k.startswith("model.decoder") for k in ckpt)

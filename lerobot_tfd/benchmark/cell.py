@@ -30,7 +30,7 @@ from lerobot_tfd.benchmark.plan import Cell
 from lerobot_tfd.benchmark.state import RUN_STATE_FILE, BCRunState
 from lerobot_tfd.cli import LOG_FORMAT
 from lerobot_tfd.integrity import read_json
-from lerobot_tfd.rundir import atomic_write_json, check_same_settings
+from lerobot_tfd.rundir import atomic_write_json, check_same_settings, machine
 
 logger = logging.getLogger("lerobot_tfd.benchmark")
 
@@ -143,6 +143,7 @@ def run_cell(cfg: BenchmarkConfig, cell: Cell) -> dict[str, Any]:
                 "end": time.time(),
                 "seconds": round(time.time() - t0, 2),
                 "threads": threads,
+                "machine": machine(),
             }
             atomic_write_json(record_path(out, cell), record)
             logger.info("cell %s finished in %.1f s", cell.describe(), record["seconds"])
