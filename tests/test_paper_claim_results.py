@@ -3,18 +3,28 @@ table, the paired differences and the power lines are rebuilt from the saved run
 and must match the committed tables exactly, and every policy of a (task, training seed) group was scored on
 the same 50 start states. Two claims are kept: `paper_claim_metaworld` (2026-12-15, encoders fine-tuned 500
 steps at batch 4) and `paper_claim_2026-12-25` (the rerun at the budget the encoders learned their tasks at),
-whose run states are committed whole so that the table is rebuilt from them and the run can be resumed."""
+whose run states are committed whole so that the table is rebuilt from them; and `paper_claim_2026-12-25b`,
+the same claim started again with its two fine-tuned encoders committed, which its `restore.sh` puts back
+where `scripts/paper_claim.sh` resumes -- checked here to be the networks its runs are made with."""
 
 from __future__ import annotations
 
 import json
+import os
+import shutil
+import subprocess
+import sys
 from pathlib import Path
+
+from safetensors import safe_open
+from safetensors.torch import load_file, save_file
 
 from lerobot_tfd.benchmark import BCRunState, build_table, config_from_record, run_dir_of
 from lerobot_tfd.benchmark.config import CONFIG_FILE, RESUME_KEYS
 
 RESULTS = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "paper_claim_metaworld"
 RERUN = RESULTS.parent / "paper_claim_2026-12-25" / "bench"
+KEPT = RESULTS.parent / "paper_claim_2026-12-25b"  # the same claim started again, its encoders committed
 HINT = "the committed results no longer follow from their episodes: rebuild them (see README.md there)"
 
 
@@ -75,3 +85,68 @@ def test_the_rerun_table_is_rebuilt_from_its_committed_run_states():
     assert written.startswith(markdown), HINT
     # the readouts without rollouts beside success: state probe and CKA of every encoder on held-out demos
     assert set(saved["readouts"]) and "state probe" in written and "CKA" in written
+
+
+def _restore(results: Path, out: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "OUT": str(out), "BIN": str(Path(sys.executable).parent)}
+    return subprocess.run(
+        ["bash", str(results / "restore.sh")], env=env, capture_output=True, text=True, timeout=600
+    )
+
+
+def test_the_kept_claim_restores_elsewhere_with_the_encoders_its_runs_were_made_with(tmp_path):
+    out = tmp_path / "claim"
+    done = _restore(KEPT, out)
+    assert done.returncode == 0, done.stdout + done.stderr
+    # paper_claim.sh skips what is restored: both encoders' training and their validation metrics
+    for name in ("tfd_all", "tfd_time"):
+        for file in (
+            "train_summary.json",
+            "eval_val.json",
+            "encoder/model.safetensors",
+            "encoder/config.json",
+        ):
+            assert (out / name / file).is_file(), (name, file)
+    digests = json.loads((KEPT / "encoders" / "digests.json").read_text())
+    assert list(digests) == ["imagenet", "imagenet+tfd(all)", "imagenet+tfd(time)"]
+    # recomputed from the restored weights, the way a resumed benchmark checks them
+    for label, entry in digests.items():
+        assert f"{label}: " in done.stdout, label
+        assert f"digest {entry['digest']} (its runs: {entry['digest']})" in done.stdout, label
+    record = json.loads((out / "bench" / CONFIG_FILE).read_text())
+    committed = json.loads((KEPT / "bench" / CONFIG_FILE).read_text())
+    assert record["encoders"] == [
+        committed["encoders"][0],
+        str(out / "tfd_all" / "encoder"),
+        str(out / "tfd_time" / "encoder"),
+    ]
+    assert record["output_dir"] == str(out / "bench")
+    assert (
+        record["encoder_digests"]
+        == committed["encoder_digests"]
+        == {k: v["digest"] for k, v in digests.items()}
+    )
+
+
+def test_a_restored_encoder_with_other_weights_is_refused_by_name(tmp_path):
+    # another network saved in its place (as a retrained encoder would be): the digest check names it
+    copy = tmp_path / "results"
+    shutil.copytree(KEPT, copy)
+    time_encoder = copy / "encoders" / "tfd_time" / "encoder"
+    shutil.rmtree(time_encoder)
+    shutil.copytree(copy / "encoders" / "tfd_all" / "encoder", time_encoder)
+    done = _restore(copy, tmp_path / "claim")
+    assert done.returncode != 0
+    assert "imagenet+tfd(time) do not hash to the digests the runs were made with" in done.stderr
+    # a weight file changed after saving: the encoder's own checksum refuses it, naming the file
+    weights = copy / "encoders" / "tfd_all" / "encoder" / "model.safetensors"
+    with safe_open(str(weights), "pt") as f:
+        metadata = f.metadata()
+    tensors = load_file(weights)
+    name = next(k for k, v in tensors.items() if v.is_floating_point())
+    tensors[name] = tensors[name] + 1e-3
+    save_file(tensors, weights, metadata=metadata)
+    done = _restore(copy, tmp_path / "claim2")
+    assert done.returncode != 0
+    assert "restore.sh: imagenet+tfd(all)" in done.stderr and "cannot be loaded" in done.stderr
+    assert "damaged or incomplete" in done.stderr and "Traceback" not in done.stderr

@@ -76,7 +76,7 @@ A visual encoder for robot learning, packaged by [lerobot_tfd](https://github.co
 from lerobot_tfd import TFDEncoder
 
 encoder = TFDEncoder.from_pretrained("<this repo id or directory>")
-embeddings = encoder(images)            # (B, {config["embed_dim"]}); uint8 or [0, 1] float images, CHW or HWC
+embeddings = encoder(images)  # (B, {config["embed_dim"]}); uint8 or [0, 1] float images, CHW or HWC
 features = encoder.encode_clips(clips)  # per-frame (B, T, D), dense (B, T, P, D), clip (B, D)
 ```
 
