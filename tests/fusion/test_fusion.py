@@ -297,8 +297,17 @@ def test_tiny_model_overfits_one_batch(backbone, freeze):
         opt.step()
     for task in ("oscc", "pnr", "scod"):
         assert last[task] < 0.1 * first[task], (task, first[task], last[task])
-    model.eval()
+    # After ~25 steps BatchNorm's running statistics still lag the batch statistics the loss was measured with
+    # (ResNet-18 end to end: eval-mode predictions then hang on rounding, and failed on one CPU type with one
+    # thread); recalibrate them on the batch, a cumulative average of one pass, before predicting in eval mode
+    batch_norms = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    for m in batch_norms:
+        m.reset_running_stats()
+        m.momentum = None
     with torch.no_grad():
+        if batch_norms:
+            model(batch["frames"], batch["keyframe"])
+        model.eval()
         assert model(batch["frames"], batch["keyframe"])["oscc_logits"].argmax(-1).tolist() == [1, 0, 1, 0]
 
 
