@@ -49,7 +49,7 @@ def host_name() -> str:
 def machine() -> dict[str, Any]:
     """What a run's numbers depend on beyond its settings: host, CPU model and the instruction set torch's
     kernels were picked for, and the versions of the libraries that compute. Fine-tuning and embedding are
-    bitwise reproducible on one CPU type, not across them (AVX2 and AVX-512 kernels round differently):
+    bitwise reproducible on one CPU type, not across them (the kernels picked for a CPU round differently):
     `train_summary.json` and every benchmark cell record carry this, so a result that does not reproduce
     elsewhere says where it was made."""
     import platform
