@@ -3,7 +3,7 @@
 # encoders (their weights, with the train summary and validation metrics that make paper_claim.sh skip their
 # training and evaluation) and bench/ (the finished groups' cell records and run states, which the benchmark
 # skips) into $OUT, then check that every encoder hashes to the digest it had when its runs were made
-# (`encoders/digests.json`, and bench/benchmark_config.json's once the benchmark has started).
+# (`encoders/digests.json`, the same as bench/benchmark_config.json's).
 #
 #   bash benchmarks/results/paper_claim_2026-12-25b/restore.sh          # into the run's own OUT (below)
 #   OUT=/data/claim bash benchmarks/results/paper_claim_2026-12-25b/restore.sh   # elsewhere: paths rewritten
@@ -30,10 +30,8 @@ for NAME in tfd_all tfd_time; do
     [[ -f "$SRC/$F" ]] && cp "$SRC/$F" "$OUT/$NAME/$F"
   done
 done
-if [[ -d "$HERE/bench" ]]; then
-  mkdir -p "$OUT/bench"
-  cp -r "$HERE/bench/." "$OUT/bench/"
-fi
+mkdir -p "$OUT/bench"
+cp -r "$HERE/bench/." "$OUT/bench/"
 
 # The paths the copies name are the saved OUT's; elsewhere they are rewritten to this OUT, and the digests
 # below still decide whether the benchmark may resume.
@@ -44,7 +42,7 @@ from pathlib import Path
 
 import torchvision  # noqa: F401  (before anything imports mujoco)
 
-from lerobot_tfd.benchmark.config import CONFIG_FILE, BenchmarkConfig
+from lerobot_tfd.benchmark.config import CONFIG_FILE
 from lerobot_tfd.benchmark.driver import DIGESTS_KEY, config_from_record
 from lerobot_tfd.benchmark.stages import encoder_digest
 
@@ -62,22 +60,16 @@ def moved(value):
 
 
 bench = Path(out) / "bench"
-if out != saved_out and bench.is_dir():
+if out != saved_out:
     for path in bench.rglob("*.json"):
         path.write_text(json.dumps(moved(json.loads(path.read_text())), indent=2) + "\n")
 digests = json.loads(Path(sys.argv[3]).read_text())  # {label: {"encoder": path or name, "digest": ...}}
-if (bench / CONFIG_FILE).is_file():
-    record = json.loads((bench / CONFIG_FILE).read_text())
-    cfg = config_from_record(record)
-    saved = record[DIGESTS_KEY]
-    if saved != {label: d["digest"] for label, d in digests.items()}:
-        sys.exit(f"restore.sh: {bench / CONFIG_FILE}'s digests {saved} are not encoders/digests.json's")
-    arms = cfg.arms()
-else:  # the benchmark has not started: the encoders as paper_claim.sh names them
-    cfg = BenchmarkConfig(
-        encoders=[moved(d["encoder"]) for d in digests.values()], labels=list(digests), image_size=112
-    )
-    arms = cfg.arms()
+record = json.loads((bench / CONFIG_FILE).read_text())
+cfg = config_from_record(record)
+saved = record[DIGESTS_KEY]
+if saved != {label: d["digest"] for label, d in digests.items()}:
+    sys.exit(f"restore.sh: {bench / CONFIG_FILE}'s digests {saved} are not encoders/digests.json's")
+arms = cfg.arms()
 wrong = []
 for arm in arms:
     try:
