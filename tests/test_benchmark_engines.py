@@ -157,7 +157,7 @@ def test_sequential_grid_reruns_no_cell_and_writes_the_same_tables(root, referen
     for run in results["runs"]:
         assert run["offline"]["episodes"] == [0, 1] and len(run["offline"]["policy_mse"]) == 2
     diff = results["offline"]["tfd"]["difference_to_first"]
-    assert diff["pairs"] == 4 and diff["resampled"] == "training seeds"
+    assert diff["pairs"] == 4 and diff["resampled"] == "training seeds, then held-out episodes"
     assert diff["ci95"][0] <= diff["value"] <= diff["ci95"][1]
     assert "**Offline action error on 2 held-out demonstrations" in (reference / "results.md").read_text()
     # the representation readouts: of the saved encoder only (the random backbone is another net per seed)

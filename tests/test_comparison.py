@@ -194,3 +194,40 @@ def test_policies_for_other_tasks_views_or_actions_are_refused():
         check_comparable("base", _config(), "tfd", _config(image=(3, 112, 112)))
     # a policy whose dataset did not record its task is compared on what both record
     check_comparable("base", _config() | {"train_task": None}, "tfd", _config(task="hammer-v3"))
+
+
+def _offline_runs(diffs_by_seed: dict[int, list[float]]) -> list[dict]:
+    def run(label: str, seed: int, mse: list[float]) -> dict:
+        offline = {"episodes": list(range(len(mse))), "policy_mse": mse, "frames": [500] * len(mse)}
+        offline["mean_action_mse"] = [0.03] * len(mse)
+        return {"label": label, "task": "hammer-v3", "view": "left", "seed": seed, "offline": offline}
+
+    runs = []
+    for seed, diffs in diffs_by_seed.items():
+        runs.append(run("a", seed, [0.01] * len(diffs)))
+        runs.append(run("b", seed, [0.01 + d for d in diffs]))
+    return runs
+
+
+def test_offline_difference_interval_counts_the_episodes_not_only_the_seeds():
+    from lerobot_tfd.benchmark import BenchmarkConfig
+    from lerobot_tfd.benchmark.offline_table import offline_summary
+
+    cfg = BenchmarkConfig(encoders=["a", "b"], tasks=["hammer-v3"], views=["left"], seeds=[0, 1])
+    # two seeds whose mean differences agree (+0.001 each) over episodes that disagree (+0.006 / -0.004):
+    # resampling the seeds alone would give [+0.001, +0.001]; the held-out episodes must widen it
+    spread = [0.006, -0.004] * 5
+    diff = offline_summary(cfg, _offline_runs({0: spread, 1: spread}))["b"]["difference_to_first"]
+    assert diff["value"] == pytest.approx(0.001) and diff["pairs"] == 20
+    assert diff["resampled"] == "training seeds, then held-out episodes"
+    lo, hi = diff["ci95"]
+    # a bootstrap of 20 episodes with standard deviation 0.005: standard error ~0.0011
+    assert lo < 0 < 0.001 < hi and hi - lo == pytest.approx(4 * 0.005 / math.sqrt(20), rel=0.25)
+    # seeds that disagree widen it further than episodes that agree within each seed
+    apart = offline_summary(cfg, _offline_runs({0: [0.0] * 10, 1: [0.002] * 10}))["b"]["difference_to_first"]
+    assert apart["value"] == pytest.approx(0.001) and apart["ci95"] == pytest.approx([0.0, 0.002])
+    # one training seed: the paired episodes alone
+    one = BenchmarkConfig(encoders=["a", "b"], tasks=["hammer-v3"], views=["left"], seeds=[0])
+    single = offline_summary(one, _offline_runs({0: spread}))["b"]["difference_to_first"]
+    assert single["resampled"] == "held-out episodes" and single["pairs"] == 10
+    assert single["ci95"][0] < 0.001 < single["ci95"][1]

@@ -214,7 +214,8 @@ def table_so_far(cfg: BenchmarkConfig, out: Path) -> dict:
         markdown += f"\n_{name}: a run state cannot be read: {why}_\n"
     atomic_write_text(out / "results_so_far.md", markdown)
     results = {"config": config_record(cfg), "table": table, "paired": paired, "runs": runs}
-    results |= {"readouts": readouts, "missing": missing, "unreadable": unreadable}
+    results |= {"offline": offline_summary(cfg, runs), "readouts": readouts}
+    results |= {"missing": missing, "unreadable": unreadable}
     atomic_write_json(out / "results_so_far.json", results)
     return results
 

@@ -3,16 +3,18 @@ demonstration frames, beside the mean action of its training demonstrations (wha
 nothing from its inputs scores), and each encoder's paired difference to the first -- the same held-out
 episodes for every encoder, so their difficulty cancels.
 
-Intervals are 95 % percentile bootstraps over training seeds when there are several (the seed varies the
-policy more than the episodes do), else over the held-out episodes.
+Intervals are the success table's: a 95 % percentile bootstrap over the held-out episodes for one training
+seed, and for several a hierarchical one -- the seeds, then the episodes within each drawn seed -- so that
+both the policy's variation between seeds and the episodes' between one another widen it. (Resampling the
+seeds alone gives, with two or three seeds, about the range of their means: not a 95 % interval.)
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from lerobot_tfd.analysis.stats import bootstrap_ci
 from lerobot_tfd.benchmark.config import BenchmarkConfig
+from lerobot_tfd.comparison import hierarchical_bootstrap
 
 
 def _pooled(runs: list[dict], key: str) -> float:
@@ -45,22 +47,21 @@ def offline_summary(cfg: BenchmarkConfig, runs: list[dict]) -> dict:
         }
         if label == base:
             continue
-        pairs = [
-            (key[3], mse - per_unit[(base, *key[1:])])
-            for key, mse in per_unit.items()
-            if key[0] == label and (base, *key[1:]) in per_unit
-        ]
-        if not pairs:
+        by_seed: dict[int, tuple[list[float], list[float]]] = {}
+        for key, mse in per_unit.items():
+            if key[0] == label and (base, *key[1:]) in per_unit:
+                first, this = by_seed.setdefault(key[3], ([], []))
+                first.append(per_unit[(base, *key[1:])])
+                this.append(mse)
+        if not by_seed:
             continue
-        seeds = np.array([s for s, _ in pairs])
-        diffs = np.array([d for _, d in pairs])
-        groups = seeds if len(np.unique(seeds)) > 1 else None
-        lo, hi = bootstrap_ci(diffs, groups)
+        value, lo, hi = hierarchical_bootstrap([by_seed[s] for s in sorted(by_seed)])
+        several = len(by_seed) > 1
         out[label]["difference_to_first"] = {
-            "value": float(diffs.mean()),
+            "value": value,
             "ci95": [lo, hi],
-            "pairs": len(pairs),
-            "resampled": "training seeds" if groups is not None else "held-out episodes",
+            "pairs": sum(len(this) for _, this in by_seed.values()),
+            "resampled": "training seeds, then held-out episodes" if several else "held-out episodes",
         }
     return out
 
@@ -73,7 +74,9 @@ def offline_lines(cfg: BenchmarkConfig, summary: dict) -> list[str]:
     lines = [
         "",
         f"**Offline action error on {cfg.heldout_demos} held-out demonstrations per task and view** (mean "
-        "squared error of the first predicted action, in action units; lower is better):",
+        "squared error of the first predicted action, in action units; lower is better; 95 % intervals of "
+        "the paired difference: a bootstrap over the held-out episodes for one training seed, over the seeds "
+        "and then their episodes for several):",
         "",
         f"| encoder | policy MSE | mean-action MSE | held-out episodes | policy MSE - {base}'s [95 % CI] |",
         "|---|---|---|---|---|",
