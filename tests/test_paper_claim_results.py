@@ -16,11 +16,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
 from lerobot_tfd.benchmark import BCRunState, build_table, config_from_record, run_dir_of
 from lerobot_tfd.benchmark.config import CONFIG_FILE, RESUME_KEYS
+from lerobot_tfd.benchmark.offline_table import offline_summary
 
 RESULTS = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "paper_claim_metaworld"
 RERUN = RESULTS.parent / "paper_claim_2026-12-25" / "bench"
@@ -56,12 +58,13 @@ def test_the_committed_claim_table_is_rebuilt_from_its_episodes():
     assert "**Mean of the last 2 evaluations (all a run has), +- 95 % CI over seeds:**" in markdown
 
 
-def test_the_rerun_table_is_rebuilt_from_its_committed_run_states():
-    finished = (RERUN / "results.json").is_file()  # the whole plan; until then the groups finished so far
+@pytest.mark.parametrize("bench", [RERUN, KEPT / "bench"], ids=["first-start", "kept"])
+def test_the_rerun_table_is_rebuilt_from_its_committed_run_states(bench: Path):
+    finished = (bench / "results.json").is_file()  # the whole plan; until then the groups finished so far
     name = "results" if finished else "results_so_far"
-    saved = json.loads((RERUN / f"{name}.json").read_text())
+    saved = json.loads((bench / f"{name}.json").read_text())
     cfg = config_from_record(saved["config"])
-    record = json.loads((RERUN / CONFIG_FILE).read_text())
+    record = json.loads((bench / CONFIG_FILE).read_text())
     assert {k: record[k] for k in RESUME_KEYS} == {k: saved["config"][k] for k in RESUME_KEYS}
     assert set(record["encoder_digests"]) == set(cfg.labels)  # the networks the runs used, by their weights
     runs = saved["runs"]
@@ -72,16 +75,17 @@ def test_the_rerun_table_is_rebuilt_from_its_committed_run_states():
     _same_start_states(cfg, runs)
     # each run is its committed state.json: the table needs nothing else, and a resumed benchmark skips it
     for r in runs:
-        state = BCRunState.read(run_dir_of(RERUN, r["label"], r["task"], r["view"], r["seed"]) / "state.json")
+        state = BCRunState.read(run_dir_of(bench, r["label"], r["task"], r["view"], r["seed"]) / "state.json")
         assert state.done and state.evals == r["evals"] and state.offline == r["offline"], r["label"]
         assert len(r["offline"]["episodes"]) == cfg.heldout_demos, r["label"]  # the offline action error
     for task, view, seed in groups:
-        assert (RERUN / "cells" / f"{task}_{view}_seed{seed}.json").is_file(), (task, view, seed)
+        assert (bench / "cells" / f"{task}_{view}_seed{seed}.json").is_file(), (task, view, seed)
 
     table, paired, markdown = build_table(cfg, runs)
     assert json.loads(json.dumps(paired)) == saved["paired"], HINT
     assert json.loads(json.dumps(table)) == saved["table"], HINT
-    written = (RERUN / f"{name}.md").read_text()
+    assert json.loads(json.dumps(offline_summary(cfg, runs))) == saved["offline"], HINT
+    written = (bench / f"{name}.md").read_text()
     assert written.startswith(markdown), HINT
     # the readouts without rollouts beside success: state probe and CKA of every encoder on held-out demos
     assert set(saved["readouts"]) and "state probe" in written and "CKA" in written
