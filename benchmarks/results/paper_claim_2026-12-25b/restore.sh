@@ -45,6 +45,7 @@ import torchvision  # noqa: F401  (before anything imports mujoco)
 from lerobot_tfd.benchmark.config import CONFIG_FILE
 from lerobot_tfd.benchmark.driver import DIGESTS_KEY, config_from_record
 from lerobot_tfd.benchmark.stages import encoder_digest
+from lerobot_tfd.rundir import atomic_write_json
 
 out, saved_out = sys.argv[1], sys.argv[2]
 
@@ -62,16 +63,15 @@ def moved(value):
 bench = Path(out) / "bench"
 if out != saved_out:
     for path in bench.rglob("*.json"):
-        path.write_text(json.dumps(moved(json.loads(path.read_text())), indent=2) + "\n")
+        atomic_write_json(path, moved(json.loads(path.read_text())))
 digests = json.loads(Path(sys.argv[3]).read_text())  # {label: {"encoder": path or name, "digest": ...}}
 record = json.loads((bench / CONFIG_FILE).read_text())
 cfg = config_from_record(record)
 saved = record[DIGESTS_KEY]
 if saved != {label: d["digest"] for label, d in digests.items()}:
     sys.exit(f"restore.sh: {bench / CONFIG_FILE}'s digests {saved} are not encoders/digests.json's")
-arms = cfg.arms()
 wrong = []
-for arm in arms:
+for arm in cfg.arms():
     try:
         digest, saved = encoder_digest(cfg, arm), digests[arm.label]["digest"]
     except Exception as err:  # a damaged weight file: the encoder's own check names it
